@@ -1,0 +1,219 @@
+//! One config type, loaded from a TOML preset, optionally overlaid by a TOML file
+//! and by `--set key.path=value` overrides. Unknown keys are errors, so a typo
+//! never silently falls back to a default.
+use anyhow::{bail, Context, Result};
+use serde::{Deserialize, Serialize};
+
+const PRESETS: &[(&str, &str)] = &[
+    ("tiny", include_str!("../presets/tiny.toml")),
+    ("cpu", include_str!("../presets/cpu.toml")),
+    ("paper", include_str!("../presets/paper.toml")),
+];
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    pub preset: String,
+    pub seed: u64,
+    pub device: String,
+    pub model: ModelConfig,
+    pub train: TrainConfig,
+    pub replay: ReplayConfig,
+    pub act: ActConfig,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelConfig {
+    pub cnn_depth: i64,
+    pub mlp_units: i64,
+    pub mlp_layers: i64,
+    pub deter: i64,
+    pub stoch: i64,
+    pub embed: i64,
+    pub min_std: f64,
+    pub shared_odl_encoder: bool,
+    pub discrete_kappa: f64,
+    pub actor_min_std: f64,
+    pub actor_max_std: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    pub batch_size: i64,
+    pub seq_len: i64,
+    pub train_ratio: f64,
+    pub prefill_steps: u64,
+    pub publish_every: u64,
+    pub lr_model: f64,
+    pub weight_decay: f64,
+    pub grad_clip: f64,
+    pub adam_eps: f64,
+    pub free_nats: f64,
+    pub kl_dyn_scale: f64,
+    pub kl_rep_scale: f64,
+    pub threads: i32,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ReplayConfig {
+    pub capacity_steps: u64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ActConfig {
+    pub threads: i32,
+}
+
+impl Config {
+    pub fn preset_names() -> Vec<&'static str> {
+        PRESETS.iter().map(|(n, _)| *n).collect()
+    }
+
+    pub fn preset(name: &str) -> Result<Self> {
+        Self::load(name, None, &[])
+    }
+
+    /// Preset, then the overlay file, then each `key.path=value` in order.
+    pub fn load(preset: &str, overlay: Option<&std::path::Path>, sets: &[String]) -> Result<Self> {
+        let Some((_, text)) = PRESETS.iter().find(|(n, _)| *n == preset) else {
+            bail!("unknown preset {preset:?}; expected one of {:?}", Self::preset_names());
+        };
+        let mut value: toml::Table = toml::from_str(text).context("built-in preset")?;
+        if let Some(path) = overlay {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("reading config {}", path.display()))?;
+            let over: toml::Table =
+                toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+            merge(&mut value, over);
+        }
+        for set in sets {
+            apply_set(&mut value, set)?;
+        }
+        let cfg: Config = toml::Value::Table(value).try_into().context("invalid config")?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        let m = &self.model;
+        let t = &self.train;
+        for (name, v) in [
+            ("model.cnn_depth", m.cnn_depth),
+            ("model.mlp_units", m.mlp_units),
+            ("model.mlp_layers", m.mlp_layers),
+            ("model.deter", m.deter),
+            ("model.stoch", m.stoch),
+            ("model.embed", m.embed),
+            ("train.batch_size", t.batch_size),
+            ("train.seq_len", t.seq_len),
+        ] {
+            if v < 1 {
+                bail!("{name} must be >= 1, got {v}");
+            }
+        }
+        if t.seq_len < 2 {
+            bail!("train.seq_len must be >= 2, got {}", t.seq_len);
+        }
+        if !(t.train_ratio >= 0.0 && t.train_ratio.is_finite()) {
+            bail!("train.train_ratio must be finite and >= 0, got {}", t.train_ratio);
+        }
+        if !(0.0 < m.actor_min_std && m.actor_min_std < m.actor_max_std) {
+            bail!(
+                "need 0 < model.actor_min_std < model.actor_max_std, got {} and {}",
+                m.actor_min_std,
+                m.actor_max_std
+            );
+        }
+        if !["cpu", "cuda", "auto"].contains(&self.device.as_str()) {
+            bail!("device must be cpu, cuda or auto, got {:?}", self.device);
+        }
+        if self.act.threads < 1 || t.threads < 1 {
+            bail!("act.threads and train.threads must be >= 1");
+        }
+        Ok(())
+    }
+
+    pub fn device(&self) -> tch::Device {
+        match self.device.as_str() {
+            "cuda" => tch::Device::Cuda(0),
+            "auto" => tch::Device::cuda_if_available(),
+            _ => tch::Device::Cpu,
+        }
+    }
+
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("config serialises")
+    }
+}
+
+fn merge(base: &mut toml::Table, over: toml::Table) {
+    for (k, v) in over {
+        match (base.get_mut(&k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
+            (_, v) => {
+                base.insert(k, v);
+            }
+        }
+    }
+}
+
+fn apply_set(root: &mut toml::Table, set: &str) -> Result<()> {
+    let Some((path, raw)) = set.split_once('=') else {
+        bail!("--set expects key.path=value, got {set:?}");
+    };
+    // A TOML literal if it parses as one (numbers, bools, quoted strings), else a bare string.
+    let value = toml::from_str::<toml::Table>(&format!("v = {raw}"))
+        .ok()
+        .and_then(|mut t| t.remove("v"))
+        .unwrap_or_else(|| toml::Value::String(raw.to_string()));
+    let keys: Vec<&str> = path.trim().split('.').collect();
+    let (last, parents) = keys.split_last().expect("split yields one item");
+    let mut table = root;
+    for k in parents {
+        table = match table.get_mut(*k) {
+            Some(toml::Value::Table(t)) => t,
+            _ => bail!("--set {path}: no section {k:?}"),
+        };
+    }
+    if !table.contains_key(*last) {
+        bail!("--set {path}: no key {last:?} in that section");
+    }
+    table.insert(last.to_string(), value);
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_preset_loads() {
+        for name in Config::preset_names() {
+            let cfg = Config::preset(name).unwrap();
+            assert_eq!(cfg.preset, name);
+        }
+    }
+
+    #[test]
+    fn set_overrides_and_rejects_typos() {
+        let sets = vec!["train.batch_size=7".to_string(), "device=cuda".to_string()];
+        let cfg = Config::load("tiny", None, &sets).unwrap();
+        assert_eq!(cfg.train.batch_size, 7);
+        assert_eq!(cfg.device, "cuda");
+        let err = Config::load("tiny", None, &["train.batchsize=7".into()]).unwrap_err();
+        assert!(err.to_string().contains("batchsize"), "{err}");
+        let err = Config::load("tiny", None, &["train.batch_size=0".into()]).unwrap_err();
+        assert!(format!("{err:#}").contains("batch_size"), "{err:#}");
+    }
+
+    #[test]
+    fn round_trips_through_toml() {
+        let cfg = Config::preset("cpu").unwrap();
+        let back: Config = toml::from_str(&cfg.to_toml()).unwrap();
+        assert_eq!(cfg, back);
+    }
+}

@@ -1,0 +1,545 @@
+//! The acting engine: one OS thread that owns the acting model, every session's
+//! state and the episodes being assembled. Handlers talk to it over a channel,
+//! so no tensor is ever shared between threads and no lock guards a session.
+//! Consecutive `Act` calls of different sessions share one forward pass.
+use std::collections::{HashMap, HashSet};
+use std::sync::atomic::Ordering;
+use std::sync::mpsc;
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+
+use tch::{nn, Device, Kind, Tensor};
+use tokio::sync::oneshot;
+
+use crate::config::Config;
+use crate::error::Error;
+use crate::learn::replay::{Episode, Frames, Replay};
+use crate::learn::trainer::{Mailbox, Start};
+use crate::model::rssm::State;
+use crate::model::{self, residual, ActInput, ResWm, Snapshot};
+use crate::spec::{ActionSpace, EnvSpec, ObsSpec};
+use crate::stats::Stats;
+
+/// One observation as it came off the wire, not yet checked against the spec.
+#[derive(Debug)]
+pub struct RawObs {
+    pub shape: Vec<u32>,
+    pub uint8: Vec<u8>,
+    pub float: Vec<f32>,
+}
+
+#[derive(Debug)]
+pub struct TransitionIn {
+    pub session: u64,
+    pub reward: f32,
+    pub terminated: bool,
+    pub truncated: bool,
+    pub final_obs: Option<RawObs>,
+}
+
+#[derive(Debug, Clone)]
+pub struct ActionOut {
+    pub session: u64,
+    pub action: Vec<f32>,
+    pub residual: Vec<f32>,
+    pub env_action: Vec<f32>,
+    pub discrete: u32,
+    pub version: u64,
+}
+
+type Reply<T> = oneshot::Sender<Result<T, Error>>;
+
+pub enum Command {
+    Open { spec: EnvSpec, eval: bool, reply: Reply<(u64, EnvSpec)> },
+    Close { session: u64, reply: Reply<()> },
+    Act { items: Vec<(u64, RawObs)>, reply: Reply<Vec<ActionOut>> },
+    Observe { items: Vec<TransitionIn>, reply: Reply<u64> },
+}
+
+/// Cloneable handle the gRPC handlers use.
+#[derive(Clone)]
+pub struct EngineHandle {
+    tx: mpsc::Sender<Command>,
+}
+
+impl EngineHandle {
+    pub async fn call<T>(&self, make: impl FnOnce(Reply<T>) -> Command) -> Result<T, Error> {
+        let (reply, rx) = oneshot::channel();
+        self.tx.send(make(reply)).map_err(|_| Error::ShuttingDown)?;
+        rx.await.map_err(|_| Error::ShuttingDown)?
+    }
+}
+
+/// What an in-progress episode has collected so far.
+struct EpisodeBuilder {
+    obs: Frames,
+    actions: Vec<f32>,
+    inputs: Vec<f32>,
+    rewards: Vec<f32>,
+}
+
+/// The model state a session carries from one `Act` to the next.
+struct Carry {
+    state: State,
+    prev_input: Tensor,
+    prev_action: Tensor,
+    prev_obs: Tensor,
+}
+
+struct Session {
+    eval: bool,
+    /// `None` at an episode's start.
+    carry: Option<Carry>,
+    /// An `Act` has been answered and its `Observe` has not come yet.
+    awaiting_observe: bool,
+    /// `None` for eval sessions, which store nothing.
+    episode: Option<EpisodeBuilder>,
+}
+
+struct Acting {
+    spec: EnvSpec,
+    vs: nn::VarStore,
+    model: ResWm,
+    version: u64,
+}
+
+pub struct Engine {
+    cfg: Config,
+    device: Device,
+    acting: Option<Acting>,
+    sessions: HashMap<u64, Session>,
+    next_id: u64,
+    replay: Arc<Mutex<Replay>>,
+    stats: Arc<Stats>,
+    mailbox: Mailbox,
+    trainer_start: Option<mpsc::Sender<Start>>,
+}
+
+impl Engine {
+    pub fn spawn(
+        cfg: Config,
+        replay: Arc<Mutex<Replay>>,
+        stats: Arc<Stats>,
+        mailbox: Mailbox,
+        trainer_start: mpsc::Sender<Start>,
+    ) -> (EngineHandle, JoinHandle<()>) {
+        let (tx, rx) = mpsc::channel();
+        let device = cfg.device();
+        let mut engine = Engine {
+            cfg,
+            device,
+            acting: None,
+            sessions: HashMap::new(),
+            next_id: 1,
+            replay,
+            stats,
+            mailbox,
+            trainer_start: Some(trainer_start),
+        };
+        let thread = std::thread::Builder::new()
+            .name("acting".into())
+            .spawn(move || {
+                tch::set_num_threads(engine.cfg.act.threads);
+                engine.run(rx)
+            })
+            .expect("spawn acting thread");
+        (EngineHandle { tx }, thread)
+    }
+
+    /// Serves commands until every handle is dropped.
+    fn run(&mut self, rx: mpsc::Receiver<Command>) {
+        let mut pending: Option<Command> = None;
+        loop {
+            let cmd = match pending.take() {
+                Some(c) => c,
+                None => match rx.recv() {
+                    Ok(c) => c,
+                    Err(_) => return,
+                },
+            };
+            self.take_snapshot();
+            match cmd {
+                Command::Act { mut items, reply } => {
+                    // Merge the Acts already queued (of other sessions) into this forward pass.
+                    let mut replies = vec![(reply, items.len())];
+                    let mut seen: HashSet<u64> = items.iter().map(|(s, _)| *s).collect();
+                    while let Ok(next) = rx.try_recv() {
+                        match next {
+                            Command::Act { items: more, reply }
+                                if seen.len() + more.len() <= 4096
+                                    && more.iter().all(|(s, _)| !seen.contains(s))
+                                    && unique(&more) =>
+                            {
+                                seen.extend(more.iter().map(|(s, _)| *s));
+                                replies.push((reply, more.len()));
+                                items.extend(more);
+                            }
+                            other => {
+                                pending = Some(other);
+                                break;
+                            }
+                        }
+                    }
+                    self.act_merged(items, replies);
+                }
+                Command::Open { spec, eval, reply } => {
+                    let _ = reply.send(self.open(spec, eval));
+                }
+                Command::Close { session, reply } => {
+                    let _ = reply.send(self.close(session));
+                }
+                Command::Observe { items, reply } => {
+                    let _ = reply.send(self.observe(items));
+                }
+            }
+        }
+    }
+
+    fn take_snapshot(&mut self) {
+        let Some(acting) = &mut self.acting else { return };
+        let snap = self.mailbox.lock().expect("mailbox lock").take();
+        if let Some(snap) = snap {
+            snap.load_into(&acting.vs);
+            acting.version = snap.version;
+            self.stats.model_version.store(snap.version, Ordering::SeqCst);
+        }
+    }
+
+    fn open(&mut self, spec: EnvSpec, eval: bool) -> Result<(u64, EnvSpec), Error> {
+        match &self.acting {
+            Some(acting) if acting.spec != spec => {
+                return Err(Error::precondition(format!(
+                    "this server holds a model for [{}]; the session's env spec is [{}]",
+                    acting.spec, spec
+                )))
+            }
+            Some(_) => {}
+            None => self.build_model(&spec)?,
+        }
+        let id = self.next_id;
+        self.next_id += 1;
+        let episode = (!eval).then(|| EpisodeBuilder::new(&spec.obs));
+        self.sessions.insert(id, Session { eval, carry: None, awaiting_observe: false, episode });
+        self.stats.open_sessions.store(self.sessions.len() as u32, Ordering::SeqCst);
+        Ok((id, spec))
+    }
+
+    /// The first session fixes the spec: build the acting model and start the trainer from its weights.
+    fn build_model(&mut self, spec: &EnvSpec) -> Result<(), Error> {
+        tch::manual_seed(self.cfg.seed as i64);
+        let (vs, model) = model::build(&self.cfg.model, spec, self.device);
+        if let Some(tx) = self.trainer_start.take() {
+            let _ = tx.send(Start { spec: spec.clone(), weights: Snapshot::of(&vs, 0) });
+        }
+        *self.stats.spec.lock().expect("stats lock") = Some(spec.clone());
+        tracing::info!(
+            "model built for [{spec}]: {} parameters",
+            vs.trainable_variables().iter().map(|t| t.numel()).sum::<usize>()
+        );
+        self.acting = Some(Acting { spec: spec.clone(), vs, model, version: 0 });
+        Ok(())
+    }
+
+    fn close(&mut self, session: u64) -> Result<(), Error> {
+        self.sessions.remove(&session).ok_or_else(|| unknown(session))?;
+        self.stats.open_sessions.store(self.sessions.len() as u32, Ordering::SeqCst);
+        Ok(())
+    }
+
+    fn act_merged(&mut self, items: Vec<(u64, RawObs)>, replies: Vec<(Reply<Vec<ActionOut>>, usize)>) {
+        if replies.len() == 1 {
+            let (reply, _) = replies.into_iter().next().expect("one reply");
+            let _ = reply.send(self.act(items));
+            return;
+        }
+        // Check each call on its own, so one bad call does not fail its neighbours.
+        let mut groups = Vec::new();
+        let mut rest = items.into_iter();
+        for (reply, n) in replies {
+            let group: Vec<_> = rest.by_ref().take(n).collect();
+            match self.check_act(&group) {
+                Ok(()) => groups.push((reply, group)),
+                Err(e) => {
+                    let _ = reply.send(Err(e));
+                }
+            }
+        }
+        let sizes: Vec<usize> = groups.iter().map(|(_, g)| g.len()).collect();
+        let (replies, items): (Vec<_>, Vec<_>) = groups.into_iter().unzip();
+        let items: Vec<_> = items.into_iter().flatten().collect();
+        match self.act(items) {
+            Ok(actions) => {
+                let mut actions = actions.into_iter();
+                for (reply, n) in replies.into_iter().zip(sizes) {
+                    let _ = reply.send(Ok(actions.by_ref().take(n).collect()));
+                }
+            }
+            Err(e) => {
+                for reply in replies {
+                    let _ = reply.send(Err(e.clone()));
+                }
+            }
+        }
+    }
+
+    /// Everything about an `Act` that can be wrong, checked before any state changes.
+    fn check_act(&self, items: &[(u64, RawObs)]) -> Result<(), Error> {
+        let acting = self.acting.as_ref().ok_or_else(|| Error::precondition("no session is open"))?;
+        if items.is_empty() {
+            return Err(Error::invalid("Act needs at least one item"));
+        }
+        if !unique(items) {
+            return Err(Error::invalid("a session appears twice in one Act"));
+        }
+        for (id, obs) in items {
+            let s = self.sessions.get(id).ok_or_else(|| unknown(*id))?;
+            if s.awaiting_observe {
+                return Err(Error::precondition(format!(
+                    "session {id}: Act again before Observe reported the last action's outcome"
+                )));
+            }
+            check_obs(&acting.spec.obs, obs).map_err(|e| with_session(*id, e))?;
+        }
+        Ok(())
+    }
+
+    fn act(&mut self, items: Vec<(u64, RawObs)>) -> Result<Vec<ActionOut>, Error> {
+        self.check_act(&items)?;
+        let acting = self.acting.as_ref().expect("checked");
+        let spec = &acting.spec;
+        let obs: Vec<Tensor> = items.iter().map(|(_, o)| obs_tensor(&spec.obs, o, self.device)).collect();
+        let (mut states, mut prev_inputs, mut prev_actions, mut prev_obs) = (vec![], vec![], vec![], vec![]);
+        let a = spec.action.dim();
+        for ((id, _), o) in items.iter().zip(&obs) {
+            match &self.sessions[id].carry {
+                Some(c) => {
+                    states.push(c.state.shallow());
+                    prev_inputs.push(c.prev_input.shallow_clone());
+                    prev_actions.push(c.prev_action.shallow_clone());
+                    prev_obs.push(c.prev_obs.shallow_clone());
+                }
+                None => {
+                    // Episode start: zero state, a_{-1} = 0, and o_{-1} = o_0.
+                    states.push(acting.model.rssm.initial(1, self.device));
+                    let zeros = Tensor::zeros([1, a], (Kind::Float, self.device));
+                    prev_inputs.push(zeros.shallow_clone());
+                    prev_actions.push(zeros);
+                    prev_obs.push(o.shallow_clone());
+                }
+            }
+        }
+        let cat_state = State {
+            deter: Tensor::cat(&states.iter().map(|s| &s.deter).collect::<Vec<_>>(), 0),
+            stoch: Tensor::cat(&states.iter().map(|s| &s.stoch).collect::<Vec<_>>(), 0),
+            mean: Tensor::cat(&states.iter().map(|s| &s.mean).collect::<Vec<_>>(), 0),
+            std: Tensor::cat(&states.iter().map(|s| &s.std).collect::<Vec<_>>(), 0),
+        };
+        let det: Vec<bool> = items.iter().map(|(id, _)| self.sessions[id].eval).collect();
+        let obs_b = Tensor::cat(&obs, 0);
+        let prev_action_b = Tensor::cat(&prev_actions, 0);
+        let out = tch::no_grad(|| {
+            acting.model.act(&ActInput {
+                obs: &obs_b,
+                prev_obs: &Tensor::cat(&prev_obs, 0),
+                prev_state: &cat_state,
+                prev_input: &Tensor::cat(&prev_inputs, 0),
+                prev_action: &prev_action_b,
+                deterministic: &Tensor::from_slice(&det).to_device(self.device),
+            })
+        });
+        let action_rows: Vec<f32> = to_vec(&out.action);
+        let residual_rows: Vec<f32> = to_vec(&out.residual);
+        let version = acting.version;
+        let mut replies = Vec::with_capacity(items.len());
+        for (i, ((id, raw), o)) in items.into_iter().zip(obs).enumerate() {
+            let row = |v: &[f32]| v[i * a as usize..(i + 1) * a as usize].to_vec();
+            let (action, resid) = (row(&action_rows), row(&residual_rows));
+            let (env_action, discrete) = match &spec.action {
+                ActionSpace::Box { low, high } => (residual::to_box(&action, low, high), 0),
+                ActionSpace::Discrete { .. } => {
+                    let k = action.iter().position(|&x| x > 0.5).unwrap_or(0);
+                    (vec![], k as u32)
+                }
+            };
+            let i = i as i64;
+            let session = self.sessions.get_mut(&id).expect("checked");
+            session.carry = Some(Carry {
+                state: State {
+                    deter: out.state.deter.narrow(0, i, 1),
+                    stoch: out.state.stoch.narrow(0, i, 1),
+                    mean: out.state.mean.narrow(0, i, 1),
+                    std: out.state.std.narrow(0, i, 1),
+                },
+                prev_input: out.residual.narrow(0, i, 1),
+                prev_action: out.action.narrow(0, i, 1),
+                prev_obs: o,
+            });
+            session.awaiting_observe = true;
+            if let Some(ep) = &mut session.episode {
+                ep.obs.extend(&raw.into_frames());
+                ep.actions.extend_from_slice(&action);
+                ep.inputs.extend_from_slice(&resid);
+            }
+            replies.push(ActionOut { session: id, action, residual: resid, env_action, discrete, version });
+        }
+        Ok(replies)
+    }
+
+    fn observe(&mut self, items: Vec<TransitionIn>) -> Result<u64, Error> {
+        let spec = &self.acting.as_ref().ok_or_else(|| Error::precondition("no session is open"))?.spec;
+        if items.is_empty() {
+            return Err(Error::invalid("Observe needs at least one transition"));
+        }
+        let ids: Vec<u64> = items.iter().map(|t| t.session).collect();
+        if ids.iter().collect::<HashSet<_>>().len() != ids.len() {
+            return Err(Error::invalid("a session appears twice in one Observe"));
+        }
+        for t in &items {
+            let id = t.session;
+            let s = self.sessions.get(&id).ok_or_else(|| unknown(id))?;
+            if !s.awaiting_observe {
+                return Err(Error::precondition(format!(
+                    "session {id}: Observe without an Act before it (each Act is followed by one Observe)"
+                )));
+            }
+            if !t.reward.is_finite() {
+                return Err(Error::invalid(format!("session {id}: reward must be finite, got {}", t.reward)));
+            }
+            match (&t.final_obs, t.terminated || t.truncated) {
+                (Some(o), true) => check_obs(&spec.obs, o).map_err(|e| with_session(id, e))?,
+                (None, true) => {
+                    return Err(Error::invalid(format!(
+                        "session {id}: the transition that ends an episode must carry final_observation"
+                    )))
+                }
+                (Some(_), false) => {
+                    return Err(Error::invalid(format!(
+                        "session {id}: final_observation is only sent when terminated or truncated"
+                    )))
+                }
+                (None, false) => {}
+            }
+        }
+        for t in items {
+            let s = self.sessions.get_mut(&t.session).expect("checked");
+            s.awaiting_observe = false;
+            if !s.eval {
+                self.stats.steps_ingested.fetch_add(1, Ordering::SeqCst);
+            }
+            if let Some(ep) = &mut s.episode {
+                ep.rewards.push(t.reward);
+            }
+            if t.terminated || t.truncated {
+                s.carry = None;
+                if let Some(ep) = s.episode.as_mut() {
+                    let ep = std::mem::replace(ep, EpisodeBuilder::new(&spec.obs));
+                    let final_obs = t.final_obs.expect("checked").into_frames();
+                    let episode = ep.finish(final_obs, t.terminated, t.truncated);
+                    let mut replay = self.replay.lock().expect("replay lock");
+                    replay.add(episode);
+                    self.stats.episodes_stored.store(replay.episodes_added(), Ordering::SeqCst);
+                    self.stats.replay_steps.store(replay.steps(), Ordering::SeqCst);
+                }
+            }
+        }
+        Ok(Stats::get(&self.stats.steps_ingested))
+    }
+}
+
+impl EpisodeBuilder {
+    fn new(obs: &ObsSpec) -> Self {
+        EpisodeBuilder { obs: Frames::empty_for(obs), actions: vec![], inputs: vec![], rewards: vec![] }
+    }
+
+    fn finish(mut self, final_obs: Frames, terminated: bool, truncated: bool) -> Episode {
+        self.obs.extend(&final_obs);
+        Episode {
+            obs: self.obs,
+            actions: self.actions,
+            inputs: self.inputs,
+            rewards: self.rewards,
+            terminated,
+            truncated,
+        }
+    }
+}
+
+impl RawObs {
+    fn into_frames(self) -> Frames {
+        if self.float.is_empty() {
+            Frames::U8(self.uint8)
+        } else {
+            Frames::F32(self.float)
+        }
+    }
+}
+
+fn unique(items: &[(u64, RawObs)]) -> bool {
+    items.iter().map(|(s, _)| s).collect::<HashSet<_>>().len() == items.len()
+}
+
+fn unknown(session: u64) -> Error {
+    Error::NotFound(format!("no open session {session}"))
+}
+
+fn with_session(id: u64, e: Error) -> Error {
+    match e {
+        Error::InvalidArgument(m) => Error::InvalidArgument(format!("session {id}: {m}")),
+        other => other,
+    }
+}
+
+/// Checks an observation's shape, dtype, length and values against the spec.
+pub fn check_obs(spec: &ObsSpec, obs: &RawObs) -> Result<(), Error> {
+    let want = spec.shape();
+    if obs.shape != want {
+        return Err(Error::invalid(format!("observation shape must be {want:?}, got {:?}", obs.shape)));
+    }
+    let n = spec.numel();
+    match spec {
+        ObsSpec::Pixels { .. } => {
+            if !obs.float.is_empty() {
+                return Err(Error::invalid("observation must be uint8 (uint8_data), got float_data"));
+            }
+            if obs.uint8.len() != n {
+                return Err(Error::invalid(format!(
+                    "observation must have {n} bytes for shape {want:?}, got {}",
+                    obs.uint8.len()
+                )));
+            }
+        }
+        ObsSpec::Vector { .. } => {
+            if !obs.uint8.is_empty() {
+                return Err(Error::invalid("observation must be float32 (float_data), got uint8_data"));
+            }
+            if obs.float.len() != n {
+                return Err(Error::invalid(format!(
+                    "observation must have {n} floats for shape {want:?}, got {}",
+                    obs.float.len()
+                )));
+            }
+            if let Some(i) = obs.float.iter().position(|x| !x.is_finite()) {
+                return Err(Error::invalid(format!(
+                    "observation values must be finite, got {} at index {i}",
+                    obs.float[i]
+                )));
+            }
+        }
+    }
+    Ok(())
+}
+
+/// A checked observation as a [1, ...] tensor on `device`.
+fn obs_tensor(spec: &ObsSpec, obs: &RawObs, device: Device) -> Tensor {
+    let mut shape = vec![1i64];
+    shape.extend(spec.shape().iter().map(|&d| d as i64));
+    let t = match spec {
+        ObsSpec::Pixels { .. } => Tensor::from_slice(&obs.uint8),
+        ObsSpec::Vector { .. } => Tensor::from_slice(&obs.float),
+    };
+    t.view(shape.as_slice()).to_device(device)
+}
+
+fn to_vec(t: &Tensor) -> Vec<f32> {
+    t.to_device(Device::Cpu).to_kind(Kind::Float).contiguous().view([-1]).try_into().expect("float tensor")
+}

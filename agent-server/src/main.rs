@@ -1,0 +1,124 @@
+//! `agent-server`: serves one ResWM agent over gRPC.
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
+
+use anyhow::{bail, Context, Result};
+use clap::Parser;
+use tonic::transport::Server;
+
+use agent_server::config::Config;
+use agent_server::engine::Engine;
+use agent_server::learn::replay::Replay;
+use agent_server::learn::trainer::Trainer;
+use agent_server::pb::agent_server::AgentServer;
+use agent_server::service::AgentService;
+use agent_server::stats::Stats;
+
+/// gRPC agent server holding a ResWM (residual-action world model) agent.
+///
+/// Clients open a session with their env's spec, then alternate Act (observation in,
+/// action out) and Observe (reward, terminated, truncated). The server stores every
+/// training session's episodes and trains the model in a background thread.
+#[derive(Parser, Debug)]
+#[command(version)]
+struct Args {
+    /// Address to listen on. Loopback by default; any other address needs --allow-remote.
+    #[arg(long, default_value = "127.0.0.1:50051")]
+    addr: SocketAddr,
+
+    /// Listen on a non-loopback address. There is no authentication yet: only on trusted networks.
+    #[arg(long)]
+    allow_remote: bool,
+
+    /// Built-in config preset: tiny (tests), cpu (default) or paper.
+    #[arg(long, default_value = "cpu")]
+    preset: String,
+
+    /// TOML file laid over the preset (same keys, any subset).
+    #[arg(long)]
+    config: Option<PathBuf>,
+
+    /// Override one config value, e.g. --set train.batch_size=8 (repeatable; applied last).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    sets: Vec<String>,
+
+    /// Shortcut for --set seed=N.
+    #[arg(long)]
+    seed: Option<u64>,
+
+    /// Shortcut for --set device=...: cpu, cuda or auto.
+    #[arg(long)]
+    device: Option<String>,
+
+    /// Print the resolved config as TOML and exit.
+    #[arg(long)]
+    print_config: bool,
+}
+
+fn main() -> Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let args = Args::parse();
+    let mut sets = args.sets.clone();
+    if let Some(seed) = args.seed {
+        sets.push(format!("seed={seed}"));
+    }
+    if let Some(device) = &args.device {
+        sets.push(format!("device=\"{device}\""));
+    }
+    let cfg = Config::load(&args.preset, args.config.as_deref(), &sets)?;
+    if args.print_config {
+        print!("{}", cfg.to_toml());
+        return Ok(());
+    }
+    if !args.addr.ip().is_loopback() && !args.allow_remote {
+        bail!("refusing to listen on {} (not loopback) without --allow-remote", args.addr);
+    }
+    tracing::info!("config:\n{}", cfg.to_toml());
+
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .context("tokio runtime")?;
+    runtime.block_on(serve(args.addr, cfg))
+}
+
+async fn serve(addr: SocketAddr, cfg: Config) -> Result<()> {
+    let stats = Arc::new(Stats::default());
+    let replay = Arc::new(Mutex::new(Replay::new(cfg.replay.capacity_steps)));
+    let mailbox = Arc::new(Mutex::new(None));
+    let (start_tx, start_rx) = std::sync::mpsc::channel();
+    let trainer = Trainer::spawn(cfg.clone(), replay.clone(), stats.clone(), mailbox.clone(), start_rx);
+    let (engine, acting_thread) = Engine::spawn(cfg.clone(), replay, stats.clone(), mailbox, start_tx);
+    let service = AgentService::new(engine, stats, cfg.preset.clone());
+
+    let listener = tokio::net::TcpListener::bind(addr).await.with_context(|| format!("binding {addr}"))?;
+    let local = listener.local_addr()?;
+    // Tests and scripts wait for this exact line.
+    tracing::info!("listening on {local}");
+    Server::builder()
+        .add_service(AgentServer::new(service).max_decoding_message_size(64 << 20))
+        .serve_with_incoming_shutdown(tokio_stream::wrappers::TcpListenerStream::new(listener), shutdown_signal())
+        .await?;
+    tracing::info!("shutting down: joining the trainer");
+    // The service (and with it the engine's last handle) is gone once serve returns.
+    trainer.join();
+    acting_thread.join().ok();
+    tracing::info!("trainer joined; bye");
+    Ok(())
+}
+
+async fn shutdown_signal() {
+    use tokio::signal::unix::{signal, SignalKind};
+    let mut term = signal(SignalKind::terminate()).expect("SIGTERM handler");
+    tokio::select! {
+        _ = term.recv() => tracing::info!("SIGTERM"),
+        _ = tokio::signal::ctrl_c() => tracing::info!("SIGINT"),
+    }
+}

@@ -1,0 +1,269 @@
+//! The ResWM model: ODL encoder, RSSM, heads, residual actor and critic, all under
+//! one `VarStore` so that a snapshot of it is a snapshot of everything.
+pub mod actor;
+pub mod nets;
+pub mod odl;
+pub mod residual;
+pub mod rssm;
+
+use tch::nn::{self, Module};
+use tch::{Device, Tensor};
+
+use crate::config::ModelConfig;
+use crate::spec::{EnvSpec, ObsSpec};
+use actor::Actor;
+use nets::{ConvDecoder, Mlp};
+use odl::Odl;
+use rssm::{Rssm, State};
+
+#[derive(Debug)]
+pub enum Decoder {
+    Image(ConvDecoder),
+    Vector(Mlp),
+}
+
+#[derive(Debug)]
+pub struct ResWm {
+    pub spec: EnvSpec,
+    pub odl: Odl,
+    pub rssm: Rssm,
+    pub decoder: Decoder,
+    /// `r(s_t, δa_t)`.
+    pub reward: Mlp,
+    /// Logit of "the episode continues after s_t".
+    pub cont: Mlp,
+    pub actor: Actor,
+    /// `v(s_t, a_{t-1})`: the previous action is part of a residual policy's state.
+    pub critic: Mlp,
+}
+
+/// The acting path's input for a batch of sessions at step t.
+pub struct ActInput<'a> {
+    /// Raw observations `o_t`, [B, H, W, C] uint8 or [B, D] float.
+    pub obs: &'a Tensor,
+    /// Raw `o_{t-1}` (equal to `o_t` at an episode's first step).
+    pub prev_obs: &'a Tensor,
+    /// Posterior state after step t-1 (the initial state at step 0).
+    pub prev_state: &'a State,
+    /// The transition's input that led to `o_t`: `δa_{t-1}` (zeros at step 0).
+    pub prev_input: &'a Tensor,
+    /// `a_{t-1}` (zeros at step 0).
+    pub prev_action: &'a Tensor,
+    /// [B] bool: take the policy's mode instead of a sample.
+    pub deterministic: &'a Tensor,
+}
+
+pub struct ActOutput {
+    pub state: State,
+    pub residual: Tensor,
+    pub action: Tensor,
+}
+
+impl ResWm {
+    pub fn new(vs: nn::Path, cfg: &ModelConfig, spec: &EnvSpec) -> Self {
+        let a = spec.action.dim();
+        let feat = cfg.deter + cfg.stoch;
+        let (units, layers) = (cfg.mlp_units, cfg.mlp_layers);
+        let decoder = match spec.obs {
+            ObsSpec::Pixels { height, width, channels } => Decoder::Image(ConvDecoder::new(
+                &vs / "decoder",
+                feat,
+                height,
+                width,
+                channels,
+                cfg.cnn_depth,
+            )),
+            ObsSpec::Vector { dim } => Decoder::Vector(Mlp::new(&vs / "decoder", feat, units, layers, dim)),
+        };
+        ResWm {
+            spec: spec.clone(),
+            odl: Odl::new(&vs / "odl", &spec.obs, cfg),
+            rssm: Rssm::new(&vs / "rssm", cfg, a),
+            decoder,
+            reward: Mlp::new(&vs / "reward", feat + a, units, layers, 1),
+            cont: Mlp::new(&vs / "cont", feat, units, layers, 1),
+            actor: Actor::new(&vs / "actor", cfg, feat, a, spec.action.is_discrete()),
+            critic: Mlp::new(&vs / "critic", feat + a, units, layers, 1),
+        }
+    }
+
+    pub fn action_dim(&self) -> i64 {
+        self.spec.action.dim()
+    }
+
+    /// ODL → RSSM posterior → residual actor → `a_t`. Call under `no_grad`.
+    pub fn act(&self, input: &ActInput) -> ActOutput {
+        let obs = nets::preprocess(input.obs, &self.spec.obs);
+        let prev_obs = nets::preprocess(input.prev_obs, &self.spec.obs);
+        let embed = self.odl.forward(&obs, &prev_obs);
+        let det = input.deterministic;
+        // Eval rows take the posterior's mean too, so they are fully deterministic.
+        let prior = self.rssm.img_step(input.prev_state, input.prev_input, true);
+        let sampled = self.rssm.obs_step(&prior, &embed, true);
+        let d = det.view([-1, 1]);
+        let state = State {
+            stoch: sampled.mean.where_self(&d, &sampled.stoch),
+            deter: sampled.deter,
+            mean: sampled.mean,
+            std: sampled.std,
+        };
+        let dist = self.actor.dist(&state.feat(), input.prev_action);
+        let choice = self.actor.choose(&dist, input.prev_action, det);
+        ActOutput { state, residual: choice.residual, action: choice.action }
+    }
+
+    /// Image (or vector) reconstruction mean from features.
+    pub fn decode(&self, feat: &Tensor) -> Tensor {
+        match &self.decoder {
+            Decoder::Image(d) => d.forward(feat),
+            Decoder::Vector(m) => m.forward(feat),
+        }
+    }
+}
+
+/// Builds a model in a fresh `VarStore` on `device`.
+pub fn build(cfg: &ModelConfig, spec: &EnvSpec, device: Device) -> (nn::VarStore, ResWm) {
+    let vs = nn::VarStore::new(device);
+    let model = ResWm::new(vs.root(), cfg, spec);
+    (vs, model)
+}
+
+/// A versioned copy of every weight, handed from the trainer to the acting path.
+pub struct Snapshot {
+    pub version: u64,
+    vars: Vec<(String, Tensor)>,
+}
+
+impl Snapshot {
+    pub fn of(vs: &nn::VarStore, version: u64) -> Self {
+        let vars = tch::no_grad(|| {
+            vs.variables().into_iter().map(|(name, t)| (name, t.detach().copy())).collect()
+        });
+        Snapshot { version, vars }
+    }
+
+    /// Copies the weights into `vs`, which must hold the same variables.
+    pub fn load_into(&self, vs: &nn::VarStore) {
+        let mut dst = vs.variables();
+        tch::no_grad(|| {
+            for (name, src) in &self.vars {
+                let t = dst.get_mut(name).expect("snapshot of a model with other variables");
+                t.copy_(src);
+            }
+        });
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::Config;
+    use crate::spec::ActionSpace;
+    use tch::Kind;
+
+    struct Inputs {
+        obs: Tensor,
+        state: State,
+        input_action: Tensor,
+        prev_action: Tensor,
+    }
+
+    fn inputs(m: &ResWm, b: i64) -> Inputs {
+        let spec = &m.spec;
+        let obs = match spec.obs {
+            ObsSpec::Pixels { height, width, channels } => {
+                Tensor::randint(256, [b, height, width, channels], (Kind::Uint8, Device::Cpu))
+            }
+            ObsSpec::Vector { dim } => Tensor::randn([b, dim], (Kind::Float, Device::Cpu)),
+        };
+        let a = spec.action.dim();
+        let prev_action = if spec.action.is_discrete() {
+            Tensor::zeros([b, a], (Kind::Float, Device::Cpu))
+        } else {
+            Tensor::rand([b, a], (Kind::Float, Device::Cpu)) * 2.0 - 1.0
+        };
+        let state = m.rssm.initial(b, Device::Cpu);
+        let input_action = Tensor::zeros([b, a], (Kind::Float, Device::Cpu));
+        Inputs { obs, state, input_action, prev_action }
+    }
+
+    fn act(m: &ResWm, x: &Inputs, deterministic: bool) -> ActOutput {
+        let b = x.obs.size()[0];
+        let det = Tensor::full([b], deterministic as i64, (Kind::Bool, Device::Cpu));
+        tch::no_grad(|| {
+            m.act(&ActInput {
+                obs: &x.obs,
+                prev_obs: &x.obs,
+                prev_state: &x.state,
+                prev_input: &x.input_action,
+                prev_action: &x.prev_action,
+                deterministic: &det,
+            })
+        })
+    }
+
+    fn run_act(spec: &EnvSpec, deterministic: bool) -> (ResWm, Tensor, ActOutput) {
+        let cfg = Config::preset("tiny").unwrap().model;
+        let (_vs, m) = build(&cfg, spec, Device::Cpu);
+        let x = inputs(&m, 3);
+        let out = act(&m, &x, deterministic);
+        (m, x.prev_action, out)
+    }
+
+    #[test]
+    fn continuous_act_composes_the_residual() {
+        let spec = EnvSpec {
+            obs: ObsSpec::Pixels { height: 64, width: 64, channels: 3 },
+            action: ActionSpace::Box { low: vec![-1.0; 2], high: vec![1.0; 2] },
+        };
+        let (m, prev, out) = run_act(&spec, false);
+        assert_eq!(out.action.size(), vec![3, 2]);
+        assert_eq!(out.state.deter.size(), vec![3, m.rssm.deter]);
+        let want = residual::compose(&prev, &out.residual);
+        assert!(out.action.allclose(&want, 1e-6, 1e-6, false));
+    }
+
+    #[test]
+    fn eval_rows_are_deterministic_and_train_rows_sample() {
+        let spec = EnvSpec {
+            obs: ObsSpec::Vector { dim: 5 },
+            action: ActionSpace::Box { low: vec![-1.0], high: vec![1.0] },
+        };
+        let cfg = Config::preset("tiny").unwrap().model;
+        let (_vs, m) = build(&cfg, &spec, Device::Cpu);
+        let x = inputs(&m, 4);
+        let (a, b) = (act(&m, &x, true), act(&m, &x, true));
+        assert!(a.action.equal(&b.action));
+        let (c, d) = (act(&m, &x, false), act(&m, &x, false));
+        assert!(!c.action.equal(&d.action));
+    }
+
+    #[test]
+    fn discrete_act_is_one_hot() {
+        let spec = EnvSpec {
+            obs: ObsSpec::Pixels { height: 64, width: 64, channels: 1 },
+            action: ActionSpace::Discrete { n: 6 },
+        };
+        let (_, _, out) = run_act(&spec, false);
+        assert_eq!(out.action.size(), vec![3, 6]);
+        let sums: Vec<f32> = out.action.sum_dim_intlist(-1, false, Kind::Float).try_into().unwrap();
+        assert_eq!(sums, vec![1.0; 3]);
+        assert_eq!(out.residual.size(), vec![3, 6]);
+    }
+
+    #[test]
+    fn snapshot_round_trips_weights() {
+        let cfg = Config::preset("tiny").unwrap().model;
+        let spec = EnvSpec {
+            obs: ObsSpec::Vector { dim: 3 },
+            action: ActionSpace::Discrete { n: 2 },
+        };
+        let (a, _) = build(&cfg, &spec, Device::Cpu);
+        let (b, _) = build(&cfg, &spec, Device::Cpu);
+        Snapshot::of(&a, 1).load_into(&b);
+        let va = a.variables();
+        for (name, t) in b.variables() {
+            assert!(t.equal(&va[&name]), "{name} differs");
+        }
+    }
+}

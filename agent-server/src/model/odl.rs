@@ -1,0 +1,99 @@
+//! Observation Difference Encoder (ODL):
+//!
+//! `z_t = LayerNorm(FC(f(o_t) - f'(o_{t-1})))`
+//!
+//! `f` and `f'` are CNNs for pixels and MLPs for vectors, with independent weights
+//! unless `shared_odl_encoder` is set. At an episode's first step the caller passes
+//! `o_{t-1} = o_t`.
+use tch::nn::{self, Module};
+use tch::Tensor;
+
+use super::nets::ObsNet;
+use crate::config::ModelConfig;
+use crate::spec::ObsSpec;
+
+#[derive(Debug)]
+pub struct Odl {
+    f: ObsNet,
+    /// `None` when `f'` shares `f`'s weights.
+    f_prev: Option<ObsNet>,
+    fc: nn::Linear,
+    ln: nn::LayerNorm,
+}
+
+impl Odl {
+    pub fn new(vs: nn::Path, obs: &ObsSpec, cfg: &ModelConfig) -> Self {
+        let net = |p: nn::Path| ObsNet::new(p, obs, cfg.cnn_depth, cfg.mlp_units, cfg.mlp_layers);
+        let f = net(&vs / "f");
+        let f_prev = (!cfg.shared_odl_encoder).then(|| net(&vs / "f_prev"));
+        let fc = nn::linear(&vs / "fc", f.out_dim(), cfg.embed, Default::default());
+        let ln = nn::layer_norm(&vs / "ln", vec![cfg.embed], Default::default());
+        Odl { f, f_prev, fc, ln }
+    }
+
+    /// `obs`, `prev_obs`: preprocessed, [B, ...] → `z`: [B, embed].
+    pub fn forward(&self, obs: &Tensor, prev_obs: &Tensor) -> Tensor {
+        let f_prev = self.f_prev.as_ref().unwrap_or(&self.f);
+        let diff = self.f.forward(obs) - f_prev.forward(prev_obs);
+        diff.apply(&self.fc).apply(&self.ln)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::Config;
+    use tch::{Device, Kind};
+
+    fn odl(obs: &ObsSpec, shared: bool) -> (nn::VarStore, Odl) {
+        let mut cfg = Config::preset("tiny").unwrap().model;
+        cfg.shared_odl_encoder = shared;
+        let vs = nn::VarStore::new(Device::Cpu);
+        let odl = Odl::new(vs.root(), obs, &cfg);
+        (vs, odl)
+    }
+
+    #[test]
+    fn pixel_and_vector_shapes() {
+        let embed = Config::preset("tiny").unwrap().model.embed;
+        let pixels = ObsSpec::Pixels { height: 64, width: 64, channels: 3 };
+        let (_vs, m) = odl(&pixels, false);
+        let o = Tensor::rand([5, 3, 64, 64], (Kind::Float, Device::Cpu)) - 0.5;
+        assert_eq!(m.forward(&o, &o.roll([1], [0])).size(), vec![5, embed]);
+
+        let vector = ObsSpec::Vector { dim: 7 };
+        let (_vs, m) = odl(&vector, false);
+        let o = Tensor::randn([3, 7], (Kind::Float, Device::Cpu));
+        assert_eq!(m.forward(&o, &o).size(), vec![3, embed]);
+    }
+
+    #[test]
+    fn shared_weights_make_equal_frames_cancel() {
+        let pixels = ObsSpec::Pixels { height: 32, width: 48, channels: 1 };
+        let o = Tensor::rand([2, 1, 32, 48], (Kind::Float, Device::Cpu)) - 0.5;
+        let other = Tensor::rand([2, 1, 32, 48], (Kind::Float, Device::Cpu)) - 0.5;
+        // With f = f', the difference of a frame with itself is zero, so z is FC's
+        // bias through LayerNorm, the same for every input frame.
+        let (vs, shared) = odl(&pixels, true);
+        let z1 = shared.forward(&o, &o);
+        let z2 = shared.forward(&other, &other);
+        assert!(z1.allclose(&z2, 1e-5, 1e-5, false));
+        // f' really is f: fewer parameters than the independent encoder.
+        let (vs2, independent) = odl(&pixels, false);
+        assert!(vs.variables().len() < vs2.variables().len());
+        let z1 = independent.forward(&o, &o);
+        let z2 = independent.forward(&other, &other);
+        assert!(!z1.allclose(&z2, 1e-5, 1e-5, false));
+    }
+
+    #[test]
+    fn previous_frame_changes_the_embedding() {
+        let vector = ObsSpec::Vector { dim: 4 };
+        let (_vs, m) = odl(&vector, false);
+        let o = Tensor::randn([1, 4], (Kind::Float, Device::Cpu));
+        let p = Tensor::randn([1, 4], (Kind::Float, Device::Cpu));
+        let a = m.forward(&o, &o);
+        let b = m.forward(&o, &p);
+        assert!((a - b).abs().max().double_value(&[]) > 1e-4);
+    }
+}

@@ -1,0 +1,80 @@
+//! Residual-action composition: the one place where the policy's residual and the
+//! previous action become the action the env sees.
+//!
+//! Continuous (the paper's equation): `a_t = tanh(a_{t-1} + δa_t)`, `a_{-1} = 0`.
+//!
+//! Discrete (our choice; the paper gives none): residual logits
+//! `logits_t = κ·onehot(a_{t-1}) + δℓ_t`, `a_t ~ Categorical(logits_t)`. `κ` sets how
+//! strongly the last action persists when the residual is zero; `a_{-1}` is the
+//! all-zero vector, so the first step's logits are the residual alone.
+use tch::Tensor;
+
+/// `a_t = tanh(a_{t-1} + δa_t)`, elementwise over [B, A].
+pub fn compose(prev_action: &Tensor, residual: &Tensor) -> Tensor {
+    (prev_action + residual).tanh()
+}
+
+/// `κ·onehot(a_{t-1}) + δℓ_t` over [B, n]; `prev_onehot` is all zeros at episode start.
+pub fn compose_logits(prev_onehot: &Tensor, residual_logits: &Tensor, kappa: f64) -> Tensor {
+    prev_onehot * kappa + residual_logits
+}
+
+/// Maps `a ∈ [-1, 1]` affinely onto `[low, high]`, per dimension.
+pub fn to_box(action: &[f32], low: &[f32], high: &[f32]) -> Vec<f32> {
+    action
+        .iter()
+        .zip(low.iter().zip(high))
+        .map(|(a, (l, h))| l + (a.clamp(-1.0, 1.0) + 1.0) * 0.5 * (h - l))
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::{Device, Kind};
+
+    #[test]
+    fn compose_is_tanh_of_the_sum() {
+        let prev = Tensor::from_slice(&[0.0f32, 0.5, -0.9, 0.99]).view([1, 4]);
+        let res = Tensor::from_slice(&[0.0f32, 0.25, 3.0, -10.0]).view([1, 4]);
+        let a = compose(&prev, &res);
+        let got: Vec<f32> = a.view([-1]).try_into().unwrap();
+        let want = [0.0f32, 0.75f32.tanh(), 2.1f32.tanh(), (-9.01f32).tanh()];
+        for (g, w) in got.iter().zip(want) {
+            assert!((g - w).abs() < 1e-6, "{got:?} vs {want:?}");
+        }
+    }
+
+    #[test]
+    fn composed_actions_stay_inside_the_open_interval() {
+        let prev = Tensor::rand([64, 3], (Kind::Float, Device::Cpu)) * 2.0 - 1.0;
+        let res = Tensor::randn([64, 3], (Kind::Float, Device::Cpu)) * 5.0;
+        let a = compose(&prev, &res);
+        assert!(a.abs().max().double_value(&[]) <= 1.0);
+    }
+
+    #[test]
+    fn zero_residual_keeps_the_sign_and_shrinks() {
+        // With δa = 0 the action decays towards 0 but keeps its sign: tanh(x) < x for x > 0.
+        let prev = Tensor::from_slice(&[0.8f32, -0.8]).view([1, 2]);
+        let a = compose(&prev, &prev.zeros_like());
+        let got: Vec<f32> = a.view([-1]).try_into().unwrap();
+        assert!(got[0] > 0.0 && got[0] < 0.8 && got[1] < 0.0 && got[1] > -0.8);
+    }
+
+    #[test]
+    fn residual_logits_favour_the_previous_action() {
+        let prev = Tensor::from_slice(&[0.0f32, 1.0, 0.0]).view([1, 3]);
+        let res = Tensor::zeros([1, 3], (Kind::Float, Device::Cpu));
+        let logits = compose_logits(&prev, &res, 2.0);
+        let got: Vec<f32> = logits.view([-1]).try_into().unwrap();
+        assert_eq!(got, vec![0.0, 2.0, 0.0]);
+        let start = compose_logits(&prev.zeros_like(), &res, 2.0);
+        assert_eq!(start.abs().sum(Kind::Float).double_value(&[]), 0.0);
+    }
+
+    #[test]
+    fn box_mapping_hits_the_bounds() {
+        assert_eq!(to_box(&[-1.0, 1.0, 0.0], &[-2.0, 0.0, 1.0], &[2.0, 10.0, 3.0]), vec![-2.0, 10.0, 2.0]);
+    }
+}

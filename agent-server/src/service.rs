@@ -1,0 +1,123 @@
+//! The gRPC service: turns wire messages into engine commands and back. Structural
+//! checks happen here; everything that needs the spec or a session, in the engine.
+use std::sync::Arc;
+
+use tonic::{Request, Response, Status};
+
+use crate::engine::{Command, EngineHandle, RawObs, TransitionIn};
+use crate::error::Error;
+use crate::pb::{self, agent_server::Agent};
+use crate::spec::EnvSpec;
+use crate::stats::Stats;
+
+pub struct AgentService {
+    engine: EngineHandle,
+    stats: Arc<Stats>,
+    preset: String,
+}
+
+impl AgentService {
+    pub fn new(engine: EngineHandle, stats: Arc<Stats>, preset: String) -> Self {
+        AgentService { engine, stats, preset }
+    }
+}
+
+fn raw_obs(obs: Option<pb::Observation>, what: &str) -> Result<RawObs, Error> {
+    let obs = obs.ok_or_else(|| Error::invalid(format!("{what} is missing")))?;
+    if !obs.uint8_data.is_empty() && !obs.float_data.is_empty() {
+        return Err(Error::invalid(format!("{what} sets both uint8_data and float_data")));
+    }
+    Ok(RawObs { shape: obs.shape, uint8: obs.uint8_data, float: obs.float_data })
+}
+
+#[tonic::async_trait]
+impl Agent for AgentService {
+    async fn open_session(
+        &self,
+        request: Request<pb::OpenSessionRequest>,
+    ) -> Result<Response<pb::OpenSessionReply>, Status> {
+        let req = request.into_inner();
+        let spec = req.spec.as_ref().ok_or_else(|| Error::invalid("spec is missing"))?;
+        let spec = EnvSpec::try_from(spec)?;
+        let eval = req.eval;
+        let (session_id, spec) = self.engine.call(|reply| Command::Open { spec, eval, reply }).await?;
+        tracing::debug!(session_id, eval, "session opened");
+        Ok(Response::new(pb::OpenSessionReply { session_id, server_spec: Some((&spec).into()) }))
+    }
+
+    async fn close_session(
+        &self,
+        request: Request<pb::CloseSessionRequest>,
+    ) -> Result<Response<pb::CloseSessionReply>, Status> {
+        let session = request.into_inner().session_id;
+        self.engine.call(|reply| Command::Close { session, reply }).await?;
+        Ok(Response::new(pb::CloseSessionReply {}))
+    }
+
+    async fn act(&self, request: Request<pb::ActRequest>) -> Result<Response<pb::ActReply>, Status> {
+        let items = request
+            .into_inner()
+            .items
+            .into_iter()
+            .enumerate()
+            .map(|(i, it)| Ok((it.session_id, raw_obs(it.observation, &format!("items[{i}].observation"))?)))
+            .collect::<Result<Vec<_>, Error>>()?;
+        let actions = self.engine.call(|reply| Command::Act { items, reply }).await?;
+        let actions = actions
+            .into_iter()
+            .map(|a| pb::Action {
+                session_id: a.session,
+                action: a.action,
+                residual: a.residual,
+                env_action: a.env_action,
+                discrete_action: a.discrete,
+                policy_version: a.version,
+            })
+            .collect();
+        Ok(Response::new(pb::ActReply { actions }))
+    }
+
+    async fn observe(&self, request: Request<pb::ObserveRequest>) -> Result<Response<pb::ObserveReply>, Status> {
+        let items = request
+            .into_inner()
+            .transitions
+            .into_iter()
+            .enumerate()
+            .map(|(i, t)| {
+                let final_obs = match t.final_observation {
+                    Some(o) => Some(raw_obs(Some(o), &format!("transitions[{i}].final_observation"))?),
+                    None => None,
+                };
+                Ok(TransitionIn {
+                    session: t.session_id,
+                    reward: t.reward,
+                    terminated: t.terminated,
+                    truncated: t.truncated,
+                    final_obs,
+                })
+            })
+            .collect::<Result<Vec<_>, Error>>()?;
+        let steps_ingested = self.engine.call(|reply| Command::Observe { items, reply }).await?;
+        Ok(Response::new(pb::ObserveReply { steps_ingested }))
+    }
+
+    async fn status(&self, _: Request<pb::StatusRequest>) -> Result<Response<pb::StatusReply>, Status> {
+        let s = &self.stats;
+        let trainer = s.trainer();
+        let spec = s.spec.lock().expect("stats lock").as_ref().map(pb::EnvSpec::from);
+        Ok(Response::new(pb::StatusReply {
+            model_version: Stats::get(&s.model_version),
+            steps_ingested: Stats::get(&s.steps_ingested),
+            gradient_steps: Stats::get(&s.gradient_steps),
+            trainer_state: trainer.state as i32,
+            trainer_message: trainer.message,
+            episodes_stored: Stats::get(&s.episodes_stored),
+            replay_steps: Stats::get(&s.replay_steps),
+            open_sessions: s.open_sessions.load(std::sync::atomic::Ordering::Relaxed),
+            spec,
+            losses: trainer.losses.into_iter().map(|(k, v)| (k, v as f32)).collect(),
+            train_ratio: s.train_ratio(),
+            preset: self.preset.clone(),
+        }))
+    }
+}

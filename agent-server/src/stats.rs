@@ -1,0 +1,64 @@
+//! Counters shared by the service, the acting engine and the trainer. Status
+//! reads them without waiting on either thread.
+use std::collections::BTreeMap;
+use std::sync::atomic::{AtomicU32, AtomicU64, Ordering};
+use std::sync::Mutex;
+
+use crate::pb::TrainerState;
+use crate::spec::EnvSpec;
+
+#[derive(Debug, Default)]
+pub struct Stats {
+    pub steps_ingested: AtomicU64,
+    pub gradient_steps: AtomicU64,
+    pub replayed_steps: AtomicU64,
+    pub model_version: AtomicU64,
+    pub open_sessions: AtomicU32,
+    pub episodes_stored: AtomicU64,
+    pub replay_steps: AtomicU64,
+    pub trainer: Mutex<TrainerStatus>,
+    pub spec: Mutex<Option<EnvSpec>>,
+}
+
+#[derive(Debug, Clone)]
+pub struct TrainerStatus {
+    pub state: TrainerState,
+    pub message: String,
+    pub losses: BTreeMap<String, f64>,
+}
+
+impl Default for TrainerStatus {
+    fn default() -> Self {
+        TrainerStatus {
+            state: TrainerState::Prefilling,
+            message: "waiting for the first session".into(),
+            losses: BTreeMap::new(),
+        }
+    }
+}
+
+impl Stats {
+    pub fn get(counter: &AtomicU64) -> u64 {
+        counter.load(Ordering::Relaxed)
+    }
+
+    pub fn set_trainer(&self, state: TrainerState, message: impl Into<String>) {
+        let mut t = self.trainer.lock().expect("stats lock");
+        t.state = state;
+        t.message = message.into();
+    }
+
+    pub fn trainer(&self) -> TrainerStatus {
+        self.trainer.lock().expect("stats lock").clone()
+    }
+
+    /// Replayed steps per ingested env step, so far.
+    pub fn train_ratio(&self) -> f64 {
+        let ingested = Self::get(&self.steps_ingested);
+        if ingested == 0 {
+            0.0
+        } else {
+            Self::get(&self.replayed_steps) as f64 / ingested as f64
+        }
+    }
+}
