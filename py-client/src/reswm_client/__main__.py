@@ -1,0 +1,62 @@
+"""``python -m reswm_client``: run an env against the agent server, or ask its status."""
+from __future__ import annotations
+
+import argparse
+import ast
+import sys
+
+from reswm_client.client import AgentClient
+from reswm_client.runner import make_env, run
+
+
+def _env_kwargs(pairs: list[str]) -> dict:
+    out = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep:
+            raise SystemExit(f"--env-arg expects key=value, got {pair!r}")
+        try:
+            out[key] = ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            out[key] = value
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m reswm_client", description=__doc__)
+    parser.add_argument("--server", default="127.0.0.1:50051", help="agent-server address")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p_run = sub.add_parser("run", help="drive an env against the server")
+    p_run.add_argument("--env", default="dmc/cartpole-swingup", help="dmc/<domain>-<task>, atari/<game> or a gymnasium id")
+    p_run.add_argument("--steps", type=int, default=5000, help="agent steps (each repeats the action per the env)")
+    p_run.add_argument("--seed", type=int, default=0)
+    p_run.add_argument("--eval", action="store_true", help="deterministic actions, nothing stored")
+    p_run.add_argument("--env-arg", action="append", default=[], metavar="KEY=VALUE",
+                       help="keyword argument for the env, e.g. action_repeat=4 or obs_type=state")
+    p_run.add_argument("--no-progress", action="store_true")
+
+    sub.add_parser("status", help="print the server's status")
+    args = parser.parse_args(argv)
+
+    with AgentClient(args.server) as client:
+        try:
+            client.wait_ready(timeout=10)
+        except Exception:
+            print(f"no agent-server answers at {args.server}", file=sys.stderr)
+            return 2
+        if args.command == "status":
+            print(client.status())
+            return 0
+        env = make_env(args.env, **_env_kwargs(args.env_arg))
+        summary = run(env, client, args.steps, seed=args.seed, eval=args.eval, progress=not args.no_progress)
+        env.close()
+        status = client.status()
+        print(f"summary: {summary}")
+        print(f"server: {status.steps_ingested} steps ingested, {status.gradient_steps} gradient steps, "
+              f"model version {status.model_version}, train ratio {status.train_ratio:.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

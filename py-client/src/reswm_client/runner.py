@@ -1,0 +1,83 @@
+"""Drives a gymnasium env against the agent server, with a progress bar."""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import gymnasium as gym
+from tqdm import tqdm
+
+from reswm_client.client import AgentClient
+
+
+def make_env(env_id: str, **kwargs) -> gym.Env:
+    """``dmc/...`` and ``atari/...`` ids from reswm_envs, anything else from gymnasium."""
+    if env_id.split("/", 1)[0] in ("dmc", "atari"):
+        import reswm_envs
+
+        return reswm_envs.make(env_id, **kwargs)
+    return gym.make(env_id, **kwargs)
+
+
+@dataclass
+class Summary:
+    env_steps: int = 0
+    episodes: int = 0
+    returns: list[float] = field(default_factory=list)
+    seconds: float = 0.0
+    policy_version: int = 0
+
+    @property
+    def mean_return(self) -> float:
+        return sum(self.returns) / len(self.returns) if self.returns else float("nan")
+
+    def __str__(self) -> str:
+        rate = self.env_steps / self.seconds if self.seconds else 0.0
+        last = f"{self.returns[-1]:.1f}" if self.returns else "-"
+        return (
+            f"{self.env_steps} agent steps, {self.episodes} episodes in {self.seconds:.1f} s "
+            f"({rate:.1f} steps/s); return mean {self.mean_return:.1f}, last {last}; "
+            f"policy version {self.policy_version}"
+        )
+
+
+def run(
+    env: gym.Env,
+    client: AgentClient,
+    steps: int,
+    *,
+    seed: int = 0,
+    eval: bool = False,
+    progress: bool = True,
+) -> Summary:
+    """Steps ``env`` for ``steps`` agent steps. An episode the budget cuts short is
+    left out of the returns (and the server drops it when the session closes)."""
+    agent = client.open_session(env.observation_space, env.action_space, eval=eval)
+    summary = Summary()
+    start = time.monotonic()
+    bar = tqdm(total=steps, unit="step", disable=not progress, dynamic_ncols=True)
+    obs, _ = env.reset(seed=seed)
+    episode_return = 0.0
+    try:
+        for _ in range(steps):
+            action = agent.act(obs)
+            obs, reward, terminated, truncated, _ = env.step(action)
+            agent.observe(obs, reward, terminated, truncated)
+            episode_return += reward
+            summary.env_steps += 1
+            bar.update(1)
+            if terminated or truncated:
+                summary.episodes += 1
+                summary.returns.append(episode_return)
+                summary.policy_version = agent.last.policy_version
+                bar.set_postfix(ret=f"{episode_return:.1f}", mean=f"{summary.mean_return:.1f}",
+                                eps=summary.episodes, v=summary.policy_version)
+                episode_return = 0.0
+                obs, _ = env.reset()
+    finally:
+        bar.close()
+        agent.close()
+    summary.seconds = time.monotonic() - start
+    if agent.last is not None:
+        summary.policy_version = agent.last.policy_version
+    return summary

@@ -1,0 +1,97 @@
+"""Starts and stops a local agent-server process (for the runner, scripts and tests)."""
+from __future__ import annotations
+
+import os
+import pathlib
+import re
+import signal
+import subprocess
+import threading
+import time
+
+_REPO = pathlib.Path(__file__).resolve().parents[3]
+_LISTENING = re.compile(r"listening on (\S+:\d+)")
+
+
+def default_binary() -> pathlib.Path:
+    """``$RESWM_SERVER_BIN``, else the release build of this checkout."""
+    env = os.environ.get("RESWM_SERVER_BIN")
+    return pathlib.Path(env) if env else _REPO / "target" / "release" / "agent-server"
+
+
+class LocalServer:
+    """An agent-server on a free loopback port, stopped with SIGTERM.
+
+        with LocalServer(preset="tiny") as server:
+            client = AgentClient(server.address)
+    """
+
+    def __init__(self, preset: str = "cpu", args: tuple[str, ...] = (), binary=None, log_path=None):
+        self.binary = pathlib.Path(binary) if binary else default_binary()
+        if not self.binary.exists():
+            raise FileNotFoundError(f"{self.binary} does not exist: run docker-less-scripts/setup.sh")
+        self.cmd = [str(self.binary), "--addr", "127.0.0.1:0", "--preset", preset, *args]
+        self.log_path = log_path
+        self.log: list[str] = []
+        self.address: str | None = None
+        self.proc: subprocess.Popen | None = None
+        self._drain: threading.Thread | None = None
+
+    def start(self, timeout: float = 60.0) -> "LocalServer":
+        self.proc = subprocess.Popen(
+            self.cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, bufsize=1
+        )
+        found = threading.Event()
+
+        def drain():
+            sink = open(self.log_path, "a") if self.log_path else None
+            for line in self.proc.stderr:
+                self.log.append(line)
+                if sink:
+                    sink.write(line)
+                    sink.flush()
+                m = _LISTENING.search(line)
+                if m and not found.is_set():
+                    self.address = m.group(1)
+                    found.set()
+            if sink:
+                sink.close()
+            found.set()
+
+        self._drain = threading.Thread(target=drain, daemon=True)
+        self._drain.start()
+        if not found.wait(timeout) or self.address is None:
+            self.stop()
+            raise RuntimeError("agent-server did not start:\n" + "".join(self.log[-30:]))
+        return self
+
+    def stop(self, timeout: float = 15.0) -> int:
+        """SIGTERM, then wait; returns the exit code (SIGKILL only past ``timeout``)."""
+        if self.proc is None:
+            return 0
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        if self._drain:
+            self._drain.join(5)
+        return self.proc.returncode
+
+    def wait_for(self, pattern: str, timeout: float = 10.0) -> bool:
+        """True once a log line matches ``pattern``."""
+        deadline = time.monotonic() + timeout
+        rx = re.compile(pattern)
+        while time.monotonic() < deadline:
+            if any(rx.search(line) for line in list(self.log)):
+                return True
+            time.sleep(0.05)
+        return False
+
+    def __enter__(self) -> "LocalServer":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
