@@ -1,0 +1,11 @@
+#!/usr/bin/env bash
+# Sets up if needed, then runs the Rust unit tests and the end-to-end pytest suite.
+# Extra arguments go to pytest (e.g. -k two_clients).
+set -euo pipefail
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$root"
+bash docker-less-scripts/setup.sh
+echo "== cargo test"
+cargo test -p agent-server --release
+echo "== pytest"
+.venv/bin/python -m pytest tests "$@"

@@ -1,0 +1,58 @@
+"""The envs package: real dm-control and Atari envs behind one entry point."""
+import numpy as np
+import pytest
+from gymnasium import spaces
+from gymnasium.utils.env_checker import check_env
+
+import reswm_envs
+
+
+@pytest.mark.parametrize(
+    "env_id, kwargs, shape, dtype",
+    [
+        ("dmc/cartpole-swingup", {}, (64, 64, 3), np.uint8),
+        ("dmc/cartpole-swingup", {"obs_type": "state"}, (5,), np.float32),
+        ("dmc/walker-walk", {"size": (32, 48)}, (32, 48, 3), np.uint8),
+        ("atari/pong", {}, (64, 64, 1), np.uint8),
+    ],
+)
+def test_env_passes_gymnasium_checks(env_id, kwargs, shape, dtype):
+    env = reswm_envs.make(env_id, **kwargs)
+    check_env(env, skip_render_check=True)
+    obs, _ = env.reset(seed=3)
+    assert obs.shape == shape and obs.dtype == dtype
+    assert env.observation_space.contains(obs)
+    env.close()
+
+
+def test_dmc_action_repeat_and_time_limit_truncates():
+    env = reswm_envs.make("dmc/cartpole-swingup", action_repeat=4)
+    env.reset(seed=0)
+    steps, truncated, terminated = 0, False, False
+    while not (truncated or terminated):
+        _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+        steps += 1
+    # dm-control's 1000 control steps at action repeat 4; a time limit is a truncation.
+    assert steps == 250 and truncated and not terminated
+
+
+def test_dmc_frames_depend_on_the_state():
+    env = reswm_envs.make("dmc/cartpole-swingup")
+    first, _ = env.reset(seed=0)
+    for _ in range(20):
+        obs, *_ = env.step(np.ones(1, np.float32))
+    assert np.abs(first.astype(int) - obs.astype(int)).sum() > 0
+    again, _ = env.reset(seed=0)
+    np.testing.assert_array_equal(first, again)
+
+
+def test_atari_is_discrete():
+    env = reswm_envs.make("atari/ms_pacman")
+    assert isinstance(env.action_space, spaces.Discrete) and env.action_space.n == 9
+
+
+def test_unknown_ids_are_refused_clearly():
+    with pytest.raises(ValueError, match="unknown env id"):
+        reswm_envs.make("mujoco/ant")
+    with pytest.raises(ValueError, match="no dm-control task"):
+        reswm_envs.make("dmc/cartpole-fly")
