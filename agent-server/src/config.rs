@@ -54,6 +54,18 @@ pub struct TrainConfig {
     pub kl_dyn_scale: f64,
     pub kl_rep_scale: f64,
     pub threads: i32,
+    pub horizon: i64,
+    pub gamma: f64,
+    pub lambda: f64,
+    pub lr_actor: f64,
+    pub lr_critic: f64,
+    pub actor_entropy: f64,
+    pub critic_ema: f64,
+    pub return_norm_decay: f64,
+    pub residual_sigma: f64,
+    pub residual_kl_weight: f64,
+    pub energy_weight: f64,
+    pub checkpoint_every: u64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -110,6 +122,7 @@ impl Config {
             ("model.embed", m.embed),
             ("train.batch_size", t.batch_size),
             ("train.seq_len", t.seq_len),
+            ("train.horizon", t.horizon),
         ] {
             if v < 1 {
                 bail!("{name} must be >= 1, got {v}");
@@ -127,6 +140,14 @@ impl Config {
                 m.actor_min_std,
                 m.actor_max_std
             );
+        }
+        for (name, v) in [("train.gamma", t.gamma), ("train.lambda", t.lambda), ("train.critic_ema", t.critic_ema)] {
+            if !(0.0..=1.0).contains(&v) {
+                bail!("{name} must be in [0, 1], got {v}");
+            }
+        }
+        if !(t.residual_sigma > 0.0) {
+            bail!("train.residual_sigma must be > 0, got {}", t.residual_sigma);
         }
         if !["cpu", "cuda", "auto"].contains(&self.device.as_str()) {
             bail!("device must be cpu, cuda or auto, got {:?}", self.device);

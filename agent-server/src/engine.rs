@@ -14,7 +14,7 @@ use tokio::sync::oneshot;
 use crate::config::Config;
 use crate::error::Error;
 use crate::learn::replay::{Episode, Frames, Replay};
-use crate::learn::trainer::{Mailbox, Start};
+use crate::learn::trainer::{Mailbox, Request, TrainerHandle};
 use crate::model::rssm::State;
 use crate::model::{self, residual, ActInput, ResWm, Snapshot};
 use crate::spec::{ActionSpace, EnvSpec, ObsSpec};
@@ -112,7 +112,7 @@ pub struct Engine {
     replay: Arc<Mutex<Replay>>,
     stats: Arc<Stats>,
     mailbox: Mailbox,
-    trainer_start: Option<mpsc::Sender<Start>>,
+    trainer: TrainerHandle,
 }
 
 impl Engine {
@@ -121,7 +121,8 @@ impl Engine {
         replay: Arc<Mutex<Replay>>,
         stats: Arc<Stats>,
         mailbox: Mailbox,
-        trainer_start: mpsc::Sender<Start>,
+        trainer: TrainerHandle,
+        resumed: Option<(EnvSpec, Snapshot)>,
     ) -> (EngineHandle, JoinHandle<()>) {
         let (tx, rx) = mpsc::channel();
         let device = cfg.device();
@@ -134,8 +135,11 @@ impl Engine {
             replay,
             stats,
             mailbox,
-            trainer_start: Some(trainer_start),
+            trainer,
         };
+        if let Some((spec, weights)) = resumed {
+            engine.install_model(&spec, &weights);
+        }
         let thread = std::thread::Builder::new()
             .name("acting".into())
             .spawn(move || {
@@ -224,20 +228,33 @@ impl Engine {
         Ok((id, spec))
     }
 
-    /// The first session fixes the spec: build the acting model and start the trainer from its weights.
+    /// The first session fixes the spec: build the acting model from the seed and
+    /// start the trainer from the same weights.
     fn build_model(&mut self, spec: &EnvSpec) -> Result<(), Error> {
         tch::manual_seed(self.cfg.seed as i64);
         let (vs, model) = model::build(&self.cfg.model, spec, self.device);
-        if let Some(tx) = self.trainer_start.take() {
-            let _ = tx.send(Start { spec: spec.clone(), weights: Snapshot::of(&vs, 0) });
-        }
+        let weights = Snapshot::of(&vs, 0);
+        self.install(spec, vs, model, 0);
+        self.trainer.send(Request::Start { spec: spec.clone(), weights });
+        Ok(())
+    }
+
+    /// A server resumed from a checkpoint starts with its spec and weights.
+    fn install_model(&mut self, spec: &EnvSpec, weights: &Snapshot) {
+        let (vs, model) = model::build(&self.cfg.model, spec, self.device);
+        weights.load_into(&vs);
+        self.install(spec, vs, model, weights.version);
+    }
+
+    fn install(&mut self, spec: &EnvSpec, vs: nn::VarStore, model: ResWm, version: u64) {
         *self.stats.spec.lock().expect("stats lock") = Some(spec.clone());
         tracing::info!(
-            "model built for [{spec}]: {} parameters",
-            vs.trainable_variables().iter().map(|t| t.numel()).sum::<usize>()
+            "acting model for [{spec}]: {} parameters, version {}",
+            vs.trainable_variables().iter().map(|t| t.numel()).sum::<usize>(),
+            version
         );
-        self.acting = Some(Acting { spec: spec.clone(), vs, model, version: 0 });
-        Ok(())
+        self.stats.model_version.store(version, Ordering::SeqCst);
+        self.acting = Some(Acting { spec: spec.clone(), vs, model, version });
     }
 
     fn close(&mut self, session: u64) -> Result<(), Error> {

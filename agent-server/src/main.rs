@@ -9,6 +9,7 @@ use tonic::transport::Server;
 
 use agent_server::config::Config;
 use agent_server::engine::Engine;
+use agent_server::learn::learner::Learner;
 use agent_server::learn::replay::Replay;
 use agent_server::learn::trainer::Trainer;
 use agent_server::pb::agent_server::AgentServer;
@@ -51,6 +52,11 @@ struct Args {
     #[arg(long)]
     device: Option<String>,
 
+    /// Folder for checkpoints. If it holds one, the server resumes from it (weights,
+    /// optimiser state, counters; replay is not saved). A final one is written at exit.
+    #[arg(long)]
+    checkpoint_dir: Option<PathBuf>,
+
     /// Print the resolved config as TOML and exit.
     #[arg(long)]
     print_config: bool,
@@ -87,17 +93,31 @@ fn main() -> Result<()> {
         .enable_all()
         .build()
         .context("tokio runtime")?;
-    runtime.block_on(serve(args.addr, cfg))
+    runtime.block_on(serve(args.addr, cfg, args.checkpoint_dir))
 }
 
-async fn serve(addr: SocketAddr, cfg: Config) -> Result<()> {
+async fn serve(addr: SocketAddr, cfg: Config, checkpoint_dir: Option<PathBuf>) -> Result<()> {
     let stats = Arc::new(Stats::default());
     let replay = Arc::new(Mutex::new(Replay::new(cfg.replay.capacity_steps)));
     let mailbox = Arc::new(Mutex::new(None));
-    let (start_tx, start_rx) = std::sync::mpsc::channel();
-    let trainer = Trainer::spawn(cfg.clone(), replay.clone(), stats.clone(), mailbox.clone(), start_rx);
-    let (engine, acting_thread) = Engine::spawn(cfg.clone(), replay, stats.clone(), mailbox, start_tx);
-    let service = AgentService::new(engine, stats, cfg.preset.clone());
+    let resumed = match checkpoint_dir.as_deref().map(Learner::latest).transpose()?.flatten() {
+        Some(path) => {
+            let (learner, counters) =
+                Learner::load(&path, &cfg).with_context(|| format!("resuming from {}", path.display()))?;
+            tracing::info!("resuming from {}: {counters:?}", path.display());
+            stats.restore(&counters);
+            Some((learner, counters))
+        }
+        None => None,
+    };
+    let acting_start = resumed
+        .as_ref()
+        .map(|(l, c)| (l.spec.clone(), l.snapshot(c.model_version)));
+    let (trainer, trainer_handle) =
+        Trainer::spawn(cfg.clone(), checkpoint_dir, resumed, replay.clone(), stats.clone(), mailbox.clone());
+    let (engine, acting_thread) =
+        Engine::spawn(cfg.clone(), replay, stats.clone(), mailbox, trainer_handle.clone(), acting_start);
+    let service = AgentService::new(engine, trainer_handle, stats, cfg.preset.clone());
 
     let listener = tokio::net::TcpListener::bind(addr).await.with_context(|| format!("binding {addr}"))?;
     let local = listener.local_addr()?;

@@ -6,19 +6,22 @@ use tonic::{Request, Response, Status};
 
 use crate::engine::{Command, EngineHandle, RawObs, TransitionIn};
 use crate::error::Error;
+use crate::learn::learner::Learner;
+use crate::learn::trainer::{Request as TrainerRequest, TrainerHandle};
 use crate::pb::{self, agent_server::Agent};
 use crate::spec::EnvSpec;
 use crate::stats::Stats;
 
 pub struct AgentService {
     engine: EngineHandle,
+    trainer: TrainerHandle,
     stats: Arc<Stats>,
     preset: String,
 }
 
 impl AgentService {
-    pub fn new(engine: EngineHandle, stats: Arc<Stats>, preset: String) -> Self {
-        AgentService { engine, stats, preset }
+    pub fn new(engine: EngineHandle, trainer: TrainerHandle, stats: Arc<Stats>, preset: String) -> Self {
+        AgentService { engine, trainer, stats, preset }
     }
 }
 
@@ -119,5 +122,33 @@ impl Agent for AgentService {
             train_ratio: s.train_ratio(),
             preset: self.preset.clone(),
         }))
+    }
+
+    async fn save_checkpoint(
+        &self,
+        _: Request<pb::SaveCheckpointRequest>,
+    ) -> Result<Response<pb::SaveCheckpointReply>, Status> {
+        let (path, gradient_steps) = self.trainer.call(|reply| TrainerRequest::Save { reply }).await?;
+        Ok(Response::new(pb::SaveCheckpointReply { path: path.display().to_string(), gradient_steps }))
+    }
+
+    async fn load_checkpoint(
+        &self,
+        request: Request<pb::LoadCheckpointRequest>,
+    ) -> Result<Response<pb::LoadCheckpointReply>, Status> {
+        let path = std::path::PathBuf::from(request.into_inner().path);
+        if path.as_os_str().is_empty() {
+            return Err(Error::invalid("path is empty").into());
+        }
+        // A --checkpoint-dir stands for its latest checkpoint.
+        let path = match Learner::latest(&path) {
+            Ok(Some(latest)) => latest,
+            _ => path,
+        };
+        if !path.join("meta.toml").is_file() {
+            return Err(Status::not_found(format!("{} is not a checkpoint folder", path.display())));
+        }
+        let model_version = self.trainer.call(|reply| TrainerRequest::Load { path, reply }).await?;
+        Ok(Response::new(pb::LoadCheckpointReply { model_version }))
     }
 }

@@ -1,10 +1,12 @@
 //! The env spec as the server uses it, converted from (and back to) the wire type.
 use std::fmt;
 
+use serde::{Deserialize, Serialize};
+
 use crate::error::Error;
 use crate::pb;
 
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub enum ObsSpec {
     /// uint8 HWC frames.
     Pixels { height: i64, width: i64, channels: i64 },
@@ -12,13 +14,13 @@ pub enum ObsSpec {
     Vector { dim: i64 },
 }
 
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub enum ActionSpace {
     Box { low: Vec<f32>, high: Vec<f32> },
     Discrete { n: i64 },
 }
 
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EnvSpec {
     pub obs: ObsSpec,
     pub action: ActionSpace,

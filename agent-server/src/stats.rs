@@ -12,7 +12,10 @@ pub struct Stats {
     pub steps_ingested: AtomicU64,
     pub gradient_steps: AtomicU64,
     pub replayed_steps: AtomicU64,
+    /// Version of the weights the acting path uses now.
     pub model_version: AtomicU64,
+    /// Newest version the trainer has published (acting may not have taken it yet).
+    pub published_version: AtomicU64,
     pub open_sessions: AtomicU32,
     pub episodes_stored: AtomicU64,
     pub replay_steps: AtomicU64,
@@ -50,6 +53,15 @@ impl Stats {
 
     pub fn trainer(&self) -> TrainerStatus {
         self.trainer.lock().expect("stats lock").clone()
+    }
+
+    /// Counters of a resumed run.
+    pub fn restore(&self, c: &crate::learn::learner::Counters) {
+        self.steps_ingested.store(c.steps_ingested, Ordering::SeqCst);
+        self.gradient_steps.store(c.gradient_steps, Ordering::SeqCst);
+        self.replayed_steps.store(c.replayed_steps, Ordering::SeqCst);
+        self.model_version.store(c.model_version, Ordering::SeqCst);
+        self.published_version.store(c.model_version, Ordering::SeqCst);
     }
 
     /// Replayed steps per ingested env step, so far.

@@ -5,11 +5,23 @@
 //!   reward  = ½(r(s_t, u_t) − r_t)²          (steps that have an action)
 //!   cont    = BCE(c(s_t), cont_t)
 //!   kl      = β_dyn·max(F, KL[sg(q) ‖ p]) + β_rep·max(F, KL[q ‖ sg(p)])   (KL balancing, free nats F)
+//!
+//! Behaviour (per imagined step k < H, weighted by w_k = Π_{j<k} γ·c_{j+1}, detached):
+//!   R_k     = r_k + γ·c_{k+1}·((1 − λ)·v'(s_{k+1}) + λ·R_{k+1}),  R_H = v'(s_H)   (v' the slow critic)
+//!   actor   = −R_k / max(1, S)               continuous: gradient through the dynamics
+//!           = −log π(a_k)·sg(R_k − v'(s_k)) / max(1, S)   discrete: REINFORCE
+//!             − η·H[π]                         entropy bonus
+//!             + β_KL·KL(π(δa|·) ‖ N(0, σ²I)) + λ_Δ·‖δa_k‖²   residual regularizers
+//!   critic  = ½(v(s_k) − sg(R_k))²
+//! S is an EMA of the 5th–95th percentile range of R (DreamerV3's return normalisation).
+//! Discrete: the KL regularizer is KL(π ‖ softmax(κ·onehot(a_{k−1}))), the pull towards
+//! "keep the last action" that N(0, σ²) is for continuous residuals; the energy term is ‖δℓ‖².
 use std::collections::BTreeMap;
 
 use tch::nn::Module;
 use tch::{Kind, Reduction, Tensor};
 
+use super::imagine::{Imagination, Policy};
 use super::replay::Batch;
 use crate::config::TrainConfig;
 use crate::model::nets::preprocess;
@@ -103,6 +115,122 @@ pub fn world_model_loss(m: &ResWm, batch: &Batch, cfg: &TrainConfig) -> (Tensor,
     (total, roll, terms)
 }
 
+/// λ-returns over [H, N]: `reward` r_0..r_{H-1}, `value` v_0..v_H, `discount` γ·c_1..γ·c_H.
+pub fn lambda_return(reward: &Tensor, value: &Tensor, discount: &Tensor, lambda: f64) -> Tensor {
+    let h = reward.size()[0];
+    let mut next = value.get(h);
+    let mut out = Vec::with_capacity(h as usize);
+    for k in (0..h).rev() {
+        let bootstrap = value.get(k + 1) * (1.0 - lambda) + &next * lambda;
+        next = reward.get(k) + discount.get(k) * bootstrap;
+        out.push(next.shallow_clone());
+    }
+    out.reverse();
+    Tensor::stack(&out, 0)
+}
+
+/// `KL(N(mean, std²) ‖ N(0, σ²))` per row.
+pub fn residual_kl(mean: &Tensor, std: &Tensor, sigma: f64) -> Tensor {
+    let zeros = mean.zeros_like();
+    gaussian_kl(mean, std, &zeros, &(zeros.ones_like() * sigma))
+}
+
+/// `λ_Δ·‖δa‖²` per row; its gradient is `2·λ_Δ·δa`.
+pub fn energy_penalty(residual: &Tensor, weight: f64) -> Tensor {
+    residual.square().sum_dim_intlist(-1, false, Kind::Float) * weight
+}
+
+/// EMA of the 5th–95th percentile range of returns; the actor divides by max(1, S).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ReturnNorm {
+    pub range: f64,
+    pub decay: f64,
+    pub initialised: bool,
+}
+
+impl ReturnNorm {
+    pub fn new(decay: f64) -> Self {
+        ReturnNorm { range: 0.0, decay, initialised: false }
+    }
+
+    pub fn update(&mut self, returns: &Tensor) -> f64 {
+        let flat = returns.detach().flatten(0, -1).to_kind(Kind::Float);
+        let lo = flat.quantile_scalar(0.05, None, false, "linear").double_value(&[]);
+        let hi = flat.quantile_scalar(0.95, None, false, "linear").double_value(&[]);
+        let range = hi - lo;
+        self.range = if self.initialised { self.decay * self.range + (1.0 - self.decay) * range } else { range };
+        self.initialised = true;
+        self.scale()
+    }
+
+    pub fn scale(&self) -> f64 {
+        self.range.max(1.0)
+    }
+}
+
+pub struct BehaviorLosses {
+    pub actor: Tensor,
+    pub critic: Tensor,
+    pub terms: BTreeMap<String, f64>,
+}
+
+/// Actor and critic losses on an imagined rollout.
+pub fn behavior_losses(m: &ResWm, imag: &Imagination, cfg: &TrainConfig, norm: &mut ReturnNorm) -> BehaviorLosses {
+    let h = imag.residual.size()[0];
+    let feat_now = imag.feat.narrow(0, 0, h);
+    let feat_next = imag.feat.narrow(0, 1, h);
+    let reward = m.reward.forward(&Tensor::cat(&[&feat_now, &imag.residual], -1)).squeeze_dim(-1);
+    let discount = m.cont.forward(&feat_next).squeeze_dim(-1).sigmoid() * cfg.gamma;
+    let target_v = m.critic_target.forward(&Tensor::cat(&[&imag.feat, &imag.prev_action], -1)).squeeze_dim(-1);
+    let returns = lambda_return(&reward, &target_v, &discount, cfg.lambda);
+    let weight = {
+        let d = discount.detach();
+        let ones = d.narrow(0, 0, 1).ones_like();
+        Tensor::cat(&[ones, d.narrow(0, 0, h - 1)], 0).cumprod(0, Kind::Float)
+    };
+    let scale = norm.update(&returns);
+    let wmean = |x: &Tensor| (&weight * x).mean(Kind::Float);
+
+    let (objective, entropy, reg_kl) = match &imag.policy {
+        Policy::Gaussian { mean, std } => {
+            let entropy = std.log().sum_dim_intlist(-1, false, Kind::Float)
+                + 0.5 * (2.0 * std::f64::consts::PI * std::f64::consts::E).ln() * mean.size()[2] as f64;
+            (wmean(&returns) / scale, entropy, residual_kl(mean, std, cfg.residual_sigma))
+        }
+        Policy::Categorical { logits, index, .. } => {
+            let logp = logits.log_softmax(-1, Kind::Float);
+            let taken = logp.gather(-1, &index.unsqueeze(-1), false).squeeze_dim(-1);
+            let advantage = (&returns - target_v.narrow(0, 0, h)).detach() / scale;
+            let entropy = -(logp.exp() * &logp).sum_dim_intlist(-1, false, Kind::Float);
+            let prev = imag.prev_action.narrow(0, 0, h);
+            let keep = (prev * m.actor.kappa).log_softmax(-1, Kind::Float);
+            let kl = (logp.exp() * (&logp - keep)).sum_dim_intlist(-1, false, Kind::Float);
+            (wmean(&(taken * advantage)), entropy, kl)
+        }
+    };
+    let energy = energy_penalty(&imag.residual, cfg.energy_weight);
+    let actor = -objective - wmean(&entropy) * cfg.actor_entropy
+        + wmean(&reg_kl) * cfg.residual_kl_weight
+        + wmean(&energy);
+
+    let value = m
+        .critic
+        .forward(&Tensor::cat(&[feat_now.detach(), imag.prev_action.narrow(0, 0, h).detach()], -1))
+        .squeeze_dim(-1);
+    let critic = wmean(&((value - returns.detach()).square() * 0.5));
+
+    let mut terms = BTreeMap::new();
+    terms.insert("actor/loss".into(), actor.double_value(&[]));
+    terms.insert("actor/entropy".into(), entropy.mean(Kind::Float).double_value(&[]));
+    terms.insert("actor/residual_kl".into(), reg_kl.mean(Kind::Float).double_value(&[]));
+    terms.insert("actor/residual_sq".into(), imag.residual.square().sum_dim_intlist(-1, false, Kind::Float).mean(Kind::Float).double_value(&[]));
+    terms.insert("actor/return_scale".into(), scale);
+    terms.insert("critic/loss".into(), critic.double_value(&[]));
+    terms.insert("imag/return".into(), returns.mean(Kind::Float).double_value(&[]));
+    terms.insert("imag/reward".into(), reward.mean(Kind::Float).double_value(&[]));
+    BehaviorLosses { actor, critic, terms }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -110,6 +238,7 @@ mod tests {
 
     #[test]
     fn gaussian_kl_matches_the_closed_form() {
+        let _rng = crate::torch_rng_lock();
         // KL(N(μ, s²) ‖ N(0, σ²)) = log(σ/s) + (s² + μ²)/(2σ²) − ½, per dimension.
         let (mu, s, sigma) = ([0.3f32, -1.2], [0.5f32, 2.0], 0.7f32);
         let want: f32 = mu
@@ -124,5 +253,61 @@ mod tests {
         let got = gaussian_kl(&m1, &s1, &m2, &s2).double_value(&[]) as f32;
         assert!((got - want).abs() < 1e-5, "{got} vs {want}");
         assert!(gaussian_kl(&m1, &s1, &m1, &s1).double_value(&[]).abs() < 1e-7);
+        let got = residual_kl(&m1, &s1, sigma as f64).double_value(&[]) as f32;
+        assert!((got - want).abs() < 1e-5, "{got} vs {want}");
+    }
+
+    fn col(v: &[f32]) -> Tensor {
+        Tensor::from_slice(v).view([-1, 1])
+    }
+
+    #[test]
+    fn lambda_return_by_hand() {
+        let _rng = crate::torch_rng_lock();
+        // H = 3, γ = 0.9, λ = 0.5; rewards 1, 2, 3; values v_0..v_3 = 10, 20, 30, 40.
+        let (r, v) = (col(&[1.0, 2.0, 3.0]), col(&[10.0, 20.0, 30.0, 40.0]));
+        let d = col(&[0.9, 0.9, 0.9]);
+        // R_2 = 3 + 0.9·40 = 39
+        // R_1 = 2 + 0.9·(0.5·30 + 0.5·39) = 33.05
+        // R_0 = 1 + 0.9·(0.5·20 + 0.5·33.05) = 24.8725
+        let got: Vec<f32> = lambda_return(&r, &v, &d, 0.5).view([-1]).try_into().unwrap();
+        for (g, w) in got.iter().zip([24.8725f32, 33.05, 39.0]) {
+            assert!((g - w).abs() < 1e-4, "{got:?}");
+        }
+        // A terminal after step 1 (c_2 = 0): R_1 = 2 and nothing past it counts.
+        let d = col(&[0.9, 0.0, 0.9]);
+        let got: Vec<f32> = lambda_return(&r, &v, &d, 0.5).view([-1]).try_into().unwrap();
+        // R_0 = 1 + 0.9·(0.5·20 + 0.5·2) = 10.9
+        for (g, w) in got.iter().zip([10.9f32, 2.0, 39.0]) {
+            assert!((g - w).abs() < 1e-4, "{got:?}");
+        }
+        // λ = 1: discounted Monte-Carlo return bootstrapped at the end.
+        let d = col(&[0.9, 0.9, 0.9]);
+        let got: Vec<f32> = lambda_return(&r, &v, &d, 1.0).view([-1]).try_into().unwrap();
+        assert!((got[0] - (1.0 + 0.9 * 2.0 + 0.81 * 3.0 + 0.729 * 40.0)).abs() < 1e-3);
+    }
+
+    #[test]
+    fn energy_penalty_gradient_is_two_lambda_delta() {
+        let _rng = crate::torch_rng_lock();
+        let delta = Tensor::from_slice(&[0.5f32, -1.5, 2.0]).view([1, 3]).set_requires_grad(true);
+        let pen = energy_penalty(&delta, 0.1);
+        assert!((pen.double_value(&[0]) - 0.1 * (0.25 + 2.25 + 4.0)).abs() < 1e-6);
+        pen.sum(Kind::Float).backward();
+        let grad: Vec<f32> = delta.grad().view([-1]).try_into().unwrap();
+        assert_eq!(grad, vec![0.1, -0.3, 0.4]);
+    }
+
+    #[test]
+    fn return_norm_tracks_the_percentile_range() {
+        let _rng = crate::torch_rng_lock();
+        let mut n = ReturnNorm::new(0.5);
+        let r = Tensor::arange(101, (Kind::Float, Device::Cpu)); // 0..=100: range 5..95 = 90
+        assert!((n.update(&r) - 90.0).abs() < 1e-4);
+        let small = Tensor::zeros([10], (Kind::Float, Device::Cpu));
+        assert!((n.update(&small) - 45.0).abs() < 1e-4);
+        // Small ranges do not blow returns up: the scale never drops below 1.
+        let mut n = ReturnNorm::new(0.5);
+        assert_eq!(n.update(&small), 1.0);
     }
 }

@@ -1,4 +1,6 @@
 //! Learning: the replay store, the losses, the optimiser and the trainer thread.
+pub mod imagine;
+pub mod learner;
 pub mod losses;
 pub mod optim;
 pub mod replay;

@@ -40,11 +40,23 @@ impl AdamW {
         }
     }
 
-    /// Clips the gradients to a global norm of `clip`, then takes one step.
-    /// Returns the gradient norm before clipping.
+    /// Steps on the gradients in the parameters' `.grad`.
     pub fn step(&mut self) -> f64 {
+        let grads: Vec<Tensor> = self.params.iter().map(|p| p.grad()).collect();
+        self.apply(&grads)
+    }
+
+    /// Steps on `loss`'s gradient with respect to this optimiser's parameters alone:
+    /// nothing accumulates in any `.grad`, so no other network receives this loss's gradient.
+    pub fn minimize(&mut self, loss: &Tensor) -> f64 {
+        let grads = Tensor::run_backward(&[loss], &self.params, false, false);
+        self.apply(&grads)
+    }
+
+    /// Clips `grads` to a global norm of `clip`, then takes one step.
+    /// Returns the gradient norm before clipping.
+    pub fn apply(&mut self, grads: &[Tensor]) -> f64 {
         tch::no_grad(|| {
-            let grads: Vec<Tensor> = self.params.iter().map(|p| p.grad()).collect();
             let defined: Vec<&Tensor> = grads.iter().filter(|g| g.defined()).collect();
             if defined.is_empty() {
                 return 0.0;
@@ -60,7 +72,7 @@ impl AdamW {
             self.step += 1;
             let bc1 = 1.0 - self.beta1.powi(self.step as i32);
             let bc2 = 1.0 - self.beta2.powi(self.step as i32);
-            for ((p, g), (m, v)) in self.params.iter_mut().zip(&grads).zip(self.m.iter_mut().zip(self.v.iter_mut())) {
+            for ((p, g), (m, v)) in self.params.iter_mut().zip(grads).zip(self.m.iter_mut().zip(self.v.iter_mut())) {
                 if !g.defined() {
                     continue;
                 }
@@ -79,9 +91,25 @@ impl AdamW {
         })
     }
 
-    /// Moments, for checkpoints.
-    pub fn state(&self) -> (&[Tensor], &[Tensor]) {
-        (&self.m, &self.v)
+    /// Moments as named tensors, for checkpoints.
+    pub fn named_state(&self, prefix: &str) -> Vec<(String, Tensor)> {
+        let m = self.m.iter().enumerate().map(|(i, t)| (format!("{prefix}.m.{i}"), t.shallow_clone()));
+        let v = self.v.iter().enumerate().map(|(i, t)| (format!("{prefix}.v.{i}"), t.shallow_clone()));
+        m.chain(v).collect()
+    }
+
+    /// Restores what `named_state` saved (shapes must match this optimiser's parameters).
+    pub fn load_state(&mut self, saved: &std::collections::HashMap<String, Tensor>, prefix: &str, step: i64) -> anyhow::Result<()> {
+        for (kind, moments) in [("m", &mut self.m), ("v", &mut self.v)] {
+            for (i, t) in moments.iter_mut().enumerate() {
+                let name = format!("{prefix}.{kind}.{i}");
+                let src = saved.get(&name).ok_or_else(|| anyhow::anyhow!("checkpoint lacks {name}"))?;
+                anyhow::ensure!(src.size() == t.size(), "{name}: shape {:?}, expected {:?}", src.size(), t.size());
+                tch::no_grad(|| t.copy_(src));
+            }
+        }
+        self.step = step;
+        Ok(())
     }
 }
 

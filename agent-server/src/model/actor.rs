@@ -17,7 +17,7 @@ pub struct Actor {
     discrete: bool,
     min_std: f64,
     max_std: f64,
-    kappa: f64,
+    pub kappa: f64,
 }
 
 /// The policy's distribution at one step, for a batch.

@@ -35,6 +35,36 @@ pub struct ResWm {
     pub actor: Actor,
     /// `v(s_t, a_{t-1})`: the previous action is part of a residual policy's state.
     pub critic: Mlp,
+    /// Slow copy of the critic that the λ-returns bootstrap from.
+    pub critic_target: Mlp,
+}
+
+/// Which optimiser a variable belongs to, by its path in the `VarStore`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Group {
+    WorldModel,
+    Actor,
+    Critic,
+    /// Not trained by gradient (the slow target critic).
+    Target,
+}
+
+impl Group {
+    pub fn of(name: &str) -> Group {
+        match name.split('.').next() {
+            Some("actor") => Group::Actor,
+            Some("critic") => Group::Critic,
+            Some("critic_target") => Group::Target,
+            _ => Group::WorldModel,
+        }
+    }
+}
+
+/// The variables of one group, in a stable (name) order.
+pub fn params(vs: &nn::VarStore, group: Group) -> Vec<(String, Tensor)> {
+    let mut vars: Vec<_> = vs.variables().into_iter().filter(|(n, _)| Group::of(n) == group).collect();
+    vars.sort_by(|a, b| a.0.cmp(&b.0));
+    vars
 }
 
 /// The acting path's input for a batch of sessions at step t.
@@ -84,6 +114,7 @@ impl ResWm {
             cont: Mlp::new(&vs / "cont", feat, units, layers, 1),
             actor: Actor::new(&vs / "actor", cfg, feat, a, spec.action.is_discrete()),
             critic: Mlp::new(&vs / "critic", feat + a, units, layers, 1),
+            critic_target: Mlp::new(&vs / "critic_target", feat + a, units, layers, 1),
         }
     }
 
@@ -125,7 +156,20 @@ impl ResWm {
 pub fn build(cfg: &ModelConfig, spec: &EnvSpec, device: Device) -> (nn::VarStore, ResWm) {
     let vs = nn::VarStore::new(device);
     let model = ResWm::new(vs.root(), cfg, spec);
+    update_target(&vs, 1.0);
     (vs, model)
+}
+
+/// `θ' ← (1 − τ)·θ' + τ·θ` for the slow critic; `τ = 1` copies.
+pub fn update_target(vs: &nn::VarStore, tau: f64) {
+    let critic = params(vs, Group::Critic);
+    let target = params(vs, Group::Target);
+    tch::no_grad(|| {
+        for ((cn, c), (tn, mut t)) in critic.into_iter().zip(target) {
+            debug_assert_eq!(cn.strip_prefix("critic."), tn.strip_prefix("critic_target."));
+            t.copy_(&(&t * (1.0 - tau) + c * tau));
+        }
+    });
 }
 
 /// A versioned copy of every weight, handed from the trainer to the acting path.
@@ -212,6 +256,7 @@ mod tests {
 
     #[test]
     fn continuous_act_composes_the_residual() {
+        let _rng = crate::torch_rng_lock();
         let spec = EnvSpec {
             obs: ObsSpec::Pixels { height: 64, width: 64, channels: 3 },
             action: ActionSpace::Box { low: vec![-1.0; 2], high: vec![1.0; 2] },
@@ -225,6 +270,7 @@ mod tests {
 
     #[test]
     fn eval_rows_are_deterministic_and_train_rows_sample() {
+        let _rng = crate::torch_rng_lock();
         let spec = EnvSpec {
             obs: ObsSpec::Vector { dim: 5 },
             action: ActionSpace::Box { low: vec![-1.0], high: vec![1.0] },
@@ -240,6 +286,7 @@ mod tests {
 
     #[test]
     fn discrete_act_is_one_hot() {
+        let _rng = crate::torch_rng_lock();
         let spec = EnvSpec {
             obs: ObsSpec::Pixels { height: 64, width: 64, channels: 1 },
             action: ActionSpace::Discrete { n: 6 },
@@ -253,6 +300,7 @@ mod tests {
 
     #[test]
     fn snapshot_round_trips_weights() {
+        let _rng = crate::torch_rng_lock();
         let cfg = Config::preset("tiny").unwrap().model;
         let spec = EnvSpec {
             obs: ObsSpec::Vector { dim: 3 },

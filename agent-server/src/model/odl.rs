@@ -55,6 +55,7 @@ mod tests {
 
     #[test]
     fn pixel_and_vector_shapes() {
+        let _rng = crate::torch_rng_lock();
         let embed = Config::preset("tiny").unwrap().model.embed;
         let pixels = ObsSpec::Pixels { height: 64, width: 64, channels: 3 };
         let (_vs, m) = odl(&pixels, false);
@@ -69,6 +70,7 @@ mod tests {
 
     #[test]
     fn shared_weights_make_equal_frames_cancel() {
+        let _rng = crate::torch_rng_lock();
         let pixels = ObsSpec::Pixels { height: 32, width: 48, channels: 1 };
         let o = Tensor::rand([2, 1, 32, 48], (Kind::Float, Device::Cpu)) - 0.5;
         let other = Tensor::rand([2, 1, 32, 48], (Kind::Float, Device::Cpu)) - 0.5;
@@ -88,6 +90,7 @@ mod tests {
 
     #[test]
     fn previous_frame_changes_the_embedding() {
+        let _rng = crate::torch_rng_lock();
         let vector = ObsSpec::Vector { dim: 4 };
         let (_vs, m) = odl(&vector, false);
         let o = Tensor::randn([1, 4], (Kind::Float, Device::Cpu));

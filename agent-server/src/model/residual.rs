@@ -35,6 +35,7 @@ mod tests {
 
     #[test]
     fn compose_is_tanh_of_the_sum() {
+        let _rng = crate::torch_rng_lock();
         let prev = Tensor::from_slice(&[0.0f32, 0.5, -0.9, 0.99]).view([1, 4]);
         let res = Tensor::from_slice(&[0.0f32, 0.25, 3.0, -10.0]).view([1, 4]);
         let a = compose(&prev, &res);
@@ -47,6 +48,7 @@ mod tests {
 
     #[test]
     fn composed_actions_stay_inside_the_open_interval() {
+        let _rng = crate::torch_rng_lock();
         let prev = Tensor::rand([64, 3], (Kind::Float, Device::Cpu)) * 2.0 - 1.0;
         let res = Tensor::randn([64, 3], (Kind::Float, Device::Cpu)) * 5.0;
         let a = compose(&prev, &res);
@@ -55,6 +57,7 @@ mod tests {
 
     #[test]
     fn zero_residual_keeps_the_sign_and_shrinks() {
+        let _rng = crate::torch_rng_lock();
         // With δa = 0 the action decays towards 0 but keeps its sign: tanh(x) < x for x > 0.
         let prev = Tensor::from_slice(&[0.8f32, -0.8]).view([1, 2]);
         let a = compose(&prev, &prev.zeros_like());
@@ -64,6 +67,7 @@ mod tests {
 
     #[test]
     fn residual_logits_favour_the_previous_action() {
+        let _rng = crate::torch_rng_lock();
         let prev = Tensor::from_slice(&[0.0f32, 1.0, 0.0]).view([1, 3]);
         let res = Tensor::zeros([1, 3], (Kind::Float, Device::Cpu));
         let logits = compose_logits(&prev, &res, 2.0);
@@ -75,6 +79,7 @@ mod tests {
 
     #[test]
     fn box_mapping_hits_the_bounds() {
+        let _rng = crate::torch_rng_lock();
         assert_eq!(to_box(&[-1.0, 1.0, 0.0], &[-2.0, 0.0, 1.0], &[2.0, 10.0, 3.0]), vec![-2.0, 10.0, 2.0]);
     }
 }

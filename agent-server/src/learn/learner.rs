@@ -1,0 +1,402 @@
+//! The learner: the training copy of the model, its three optimisers and the
+//! counters that make a run resumable. One `train_step` trains world model,
+//! actor and critic together on one replayed batch.
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use serde::{Deserialize, Serialize};
+use tch::{nn, Tensor};
+
+use super::imagine::imagine;
+use super::losses::{self, ReturnNorm};
+use super::optim::AdamW;
+use super::replay::Batch;
+use crate::config::Config;
+use crate::model::{self, Group, ResWm, Snapshot};
+use crate::spec::EnvSpec;
+
+/// Everything besides tensors that a resumed run needs.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Counters {
+    pub gradient_steps: u64,
+    pub model_version: u64,
+    pub steps_ingested: u64,
+    pub replayed_steps: u64,
+    pub sampler_rng: u64,
+    pub return_range: f64,
+    pub return_norm_initialised: bool,
+}
+
+pub struct Learner {
+    pub cfg: Config,
+    pub spec: EnvSpec,
+    pub vs: nn::VarStore,
+    pub model: ResWm,
+    opt_model: AdamW,
+    opt_actor: AdamW,
+    opt_critic: AdamW,
+    pub norm: ReturnNorm,
+}
+
+fn tensors(vs: &nn::VarStore, group: Group) -> Vec<Tensor> {
+    model::params(vs, group).into_iter().map(|(_, t)| t).collect()
+}
+
+impl Learner {
+    /// A fresh learner; with `weights`, it starts from them (the acting path's initial weights).
+    pub fn new(cfg: &Config, spec: &EnvSpec, weights: Option<&Snapshot>) -> Self {
+        let (vs, model) = model::build(&cfg.model, spec, cfg.device());
+        if let Some(w) = weights {
+            w.load_into(&vs);
+        }
+        let t = &cfg.train;
+        let opt = |g, lr| AdamW::new(tensors(&vs, g), lr, t.adam_eps, t.weight_decay, t.grad_clip);
+        Learner {
+            opt_model: opt(Group::WorldModel, t.lr_model),
+            opt_actor: opt(Group::Actor, t.lr_actor),
+            opt_critic: opt(Group::Critic, t.lr_critic),
+            norm: ReturnNorm::new(t.return_norm_decay),
+            cfg: cfg.clone(),
+            spec: spec.clone(),
+            vs,
+            model,
+        }
+    }
+
+    /// World model, then actor and critic on rollouts imagined from the batch's
+    /// posterior states, each with its own optimiser; then the slow critic moves.
+    pub fn train_step(&mut self, batch: &Batch) -> Result<BTreeMap<String, f64>> {
+        let t = &self.cfg.train;
+        let (wm_loss, roll, mut terms) = losses::world_model_loss(&self.model, batch, t);
+        ensure_finite(&terms, "world-model")?;
+        terms.insert("wm/grad_norm".into(), self.opt_model.minimize(&wm_loss));
+
+        // Every posterior state of the window starts a rollout, with its a_{t-1}.
+        let post = roll.post.detach();
+        let n = post.deter.size()[0] * post.deter.size()[1];
+        let flat = |x: &Tensor| x.reshape([n, -1]);
+        let start = model::rssm::State {
+            deter: flat(&post.deter),
+            stoch: flat(&post.stoch),
+            mean: flat(&post.mean),
+            std: flat(&post.std),
+        };
+        let imag = imagine(&self.model, &start, &flat(&batch.prev_action), t.horizon);
+        let b = losses::behavior_losses(&self.model, &imag, t, &mut self.norm);
+        terms.extend(b.terms);
+        ensure_finite(&terms, "behaviour")?;
+        terms.insert("actor/grad_norm".into(), self.opt_actor.minimize(&b.actor));
+        terms.insert("critic/grad_norm".into(), self.opt_critic.minimize(&b.critic));
+        model::update_target(&self.vs, t.critic_ema);
+        Ok(terms)
+    }
+
+    pub fn snapshot(&self, version: u64) -> Snapshot {
+        Snapshot::of(&self.vs, version)
+    }
+
+    /// Writes a checkpoint into `dir/ckpt-<gradient steps>` atomically (a temporary
+    /// folder, renamed when complete), then points `dir/latest` at it.
+    pub fn save(&self, dir: &Path, counters: &Counters) -> Result<PathBuf> {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        let name = format!("ckpt-{:09}", counters.gradient_steps);
+        let tmp = dir.join(format!(".tmp-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&tmp);
+        std::fs::create_dir_all(&tmp)?;
+        self.vs.save(tmp.join("weights.ot")).context("saving weights")?;
+        let mut optim = self.opt_model.named_state("model");
+        optim.extend(self.opt_actor.named_state("actor"));
+        optim.extend(self.opt_critic.named_state("critic"));
+        Tensor::save_multi(&optim, tmp.join("optim.ot")).context("saving optimiser state")?;
+        let meta = Meta {
+            counters: Counters {
+                return_range: self.norm.range,
+                return_norm_initialised: self.norm.initialised,
+                ..counters.clone()
+            },
+            optimiser_steps: [self.opt_model.step, self.opt_actor.step, self.opt_critic.step],
+            spec: self.spec.clone(),
+        };
+        std::fs::write(tmp.join("meta.toml"), toml::to_string(&meta)?)?;
+        std::fs::write(tmp.join("config.toml"), self.cfg.to_toml())?;
+        sync_dir(&tmp)?;
+        let final_dir = dir.join(&name);
+        let _ = std::fs::remove_dir_all(&final_dir);
+        std::fs::rename(&tmp, &final_dir).context("renaming the checkpoint into place")?;
+        let latest_tmp = dir.join(".latest.tmp");
+        std::fs::write(&latest_tmp, format!("{name}\n"))?;
+        std::fs::File::open(&latest_tmp)?.sync_all()?;
+        std::fs::rename(&latest_tmp, dir.join("latest"))?;
+        sync_dir(dir)?;
+        prune(dir, &name, 3);
+        Ok(final_dir)
+    }
+
+    /// The checkpoint `dir/latest` names, or `None` where there is none.
+    pub fn latest(dir: &Path) -> Result<Option<PathBuf>> {
+        match std::fs::read_to_string(dir.join("latest")) {
+            Ok(name) => Ok(Some(dir.join(name.trim()))),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+            Err(e) => Err(e).with_context(|| format!("reading {}/latest", dir.display())),
+        }
+    }
+
+    /// Loads a checkpoint folder. Its saved config must describe the same model as `cfg`.
+    pub fn load(path: &Path, cfg: &Config) -> Result<(Learner, Counters)> {
+        let saved_cfg: Config = toml::from_str(
+            &std::fs::read_to_string(path.join("config.toml"))
+                .with_context(|| format!("reading {}/config.toml", path.display()))?,
+        )
+        .context("parsing the checkpoint's config")?;
+        check_compatible(&saved_cfg, cfg)?;
+        let meta: Meta = toml::from_str(&std::fs::read_to_string(path.join("meta.toml"))?)
+            .context("parsing the checkpoint's meta.toml")?;
+        let mut learner = Learner::new(cfg, &meta.spec, None);
+        learner.vs.load(path.join("weights.ot")).context("loading weights")?;
+        let saved: HashMap<String, Tensor> =
+            Tensor::load_multi_with_device(path.join("optim.ot"), cfg.device())?.into_iter().collect();
+        let [sm, sa, sc] = meta.optimiser_steps;
+        learner.opt_model.load_state(&saved, "model", sm)?;
+        learner.opt_actor.load_state(&saved, "actor", sa)?;
+        learner.opt_critic.load_state(&saved, "critic", sc)?;
+        learner.norm.range = meta.counters.return_range;
+        learner.norm.initialised = meta.counters.return_norm_initialised;
+        Ok((learner, meta.counters))
+    }
+}
+
+#[derive(Debug, Serialize, Deserialize)]
+struct Meta {
+    counters: Counters,
+    optimiser_steps: [i64; 3],
+    spec: EnvSpec,
+}
+
+/// A checkpoint loads only into a server whose model is configured the same way.
+pub fn check_compatible(saved: &Config, running: &Config) -> Result<()> {
+    if saved.model != running.model {
+        bail!(
+            "the checkpoint's model config differs from this server's:\n  checkpoint: {:?}\n  server:     {:?}",
+            saved.model,
+            running.model
+        );
+    }
+    Ok(())
+}
+
+fn ensure_finite(terms: &BTreeMap<String, f64>, what: &str) -> Result<()> {
+    if let Some((k, v)) = terms.iter().find(|(_, v)| !v.is_finite()) {
+        bail!("{what} loss term {k} is {v}: not finite (all terms: {terms:?})");
+    }
+    Ok(())
+}
+
+fn sync_dir(dir: &Path) -> Result<()> {
+    for entry in std::fs::read_dir(dir)? {
+        let path = entry?.path();
+        if path.is_file() {
+            std::fs::File::open(&path)?.sync_all()?;
+        }
+    }
+    std::fs::File::open(dir)?.sync_all()?;
+    Ok(())
+}
+
+/// Keeps the newest `keep` checkpoints (and always `current`).
+fn prune(dir: &Path, current: &str, keep: usize) {
+    let Ok(entries) = std::fs::read_dir(dir) else { return };
+    let mut names: Vec<String> = entries
+        .filter_map(|e| e.ok()?.file_name().into_string().ok())
+        .filter(|n| n.starts_with("ckpt-"))
+        .collect();
+    names.sort();
+    let excess = names.len().saturating_sub(keep);
+    for name in names.into_iter().take(excess) {
+        if name != current {
+            let _ = std::fs::remove_dir_all(dir.join(name));
+        }
+    }
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+    use crate::learn::replay::{assemble, Episode, Frames};
+    use crate::model::ActInput;
+    use crate::spec::{ActionSpace, ObsSpec};
+    use tch::{Device, Kind};
+
+    pub fn vector_spec() -> EnvSpec {
+        EnvSpec { obs: ObsSpec::Vector { dim: 3 }, action: ActionSpace::Box { low: vec![-1.0; 2], high: vec![1.0; 2] } }
+    }
+
+    /// A fixed dataset with learnable structure: x_{t+1} = 0.9·x_t + [a, 0] (a = first action
+    /// dimension, repeated), reward = x_0. Deterministic in `seed`.
+    pub fn synthetic_batch(spec: &EnvSpec, seed: u64, batch: usize, len: usize) -> Batch {
+        let mut rng = super::super::replay::Rng::new(seed);
+        let mut uniform = || (rng.next_u64() >> 11) as f32 / (1u64 << 53) as f32 * 2.0 - 1.0;
+        let episodes: Vec<_> = (0..batch)
+            .map(|_| {
+                let mut x = [uniform(), uniform(), uniform()];
+                let (mut obs, mut actions, mut rewards) = (x.to_vec(), vec![], vec![]);
+                for _ in 0..len {
+                    let a = uniform();
+                    actions.extend([a, a]);
+                    x = [0.9 * x[0] + 0.5 * a, 0.9 * x[1] + 0.1 * x[0], 0.9 * x[2]];
+                    rewards.push(x[0]);
+                    obs.extend(x);
+                }
+                let ep = Episode {
+                    obs: Frames::F32(obs),
+                    inputs: actions.clone(),
+                    actions,
+                    rewards,
+                    terminated: false,
+                    truncated: true,
+                };
+                (std::sync::Arc::new(ep), 0)
+            })
+            .collect();
+        assemble(&episodes, len, spec, Device::Cpu)
+    }
+
+    fn tiny() -> Config {
+        Config::preset("tiny").unwrap()
+    }
+
+    #[test]
+    fn world_model_loss_falls_on_a_fixed_dataset() {
+        let _rng = crate::torch_rng_lock();
+        tch::set_num_threads(1);
+        tch::manual_seed(0);
+        let spec = vector_spec();
+        let mut learner = Learner::new(&tiny(), &spec, None);
+        let batch = synthetic_batch(&spec, 1, 8, 8);
+        let wm = |l: &Learner| {
+            let (loss, _, _) = losses::world_model_loss(&l.model, &batch, &l.cfg.train);
+            loss.double_value(&[])
+        };
+        let before = wm(&learner);
+        for _ in 0..150 {
+            learner.train_step(&batch).unwrap();
+        }
+        let after = wm(&learner);
+        // Recon + reward + cont + KL (floored by free nats) falls at least 3x.
+        assert!(after * 3.0 < before, "world-model loss {before} -> {after}");
+    }
+
+    #[test]
+    fn actor_gradient_flows_through_the_dynamics_and_not_into_the_world_model() {
+        let _rng = crate::torch_rng_lock();
+        tch::manual_seed(0);
+        let spec = vector_spec();
+        let mut learner = Learner::new(&tiny(), &spec, None);
+        let batch = synthetic_batch(&spec, 2, 4, 8);
+        let (_, roll, _) = losses::world_model_loss(&learner.model, &batch, &learner.cfg.train);
+        let post = roll.post.detach();
+        let flat = |x: &Tensor| x.reshape([32, -1]);
+        let start = model::rssm::State {
+            deter: flat(&post.deter),
+            stoch: flat(&post.stoch),
+            mean: flat(&post.mean),
+            std: flat(&post.std),
+        };
+        let imag = imagine(&learner.model, &start, &flat(&batch.prev_action), 5);
+        let actor_params = tensors(&learner.vs, Group::Actor);
+        // s_1 depends on the actor only through δa_0 and the transition.
+        let through_dynamics = Tensor::run_backward(&[imag.feat.get(1).sum(Kind::Float)], &actor_params, true, false);
+        let norm: f64 = through_dynamics.iter().filter(|g| g.defined()).map(|g| g.square().sum(Kind::Float).double_value(&[])).sum();
+        assert!(norm > 0.0, "no gradient from s_1 into the actor");
+
+        let wm_before: Vec<Tensor> = tensors(&learner.vs, Group::WorldModel).iter().map(|t| t.detach().copy()).collect();
+        let actor_before: Vec<Tensor> = actor_params.iter().map(|t| t.detach().copy()).collect();
+        let b = losses::behavior_losses(&learner.model, &imag, &learner.cfg.train, &mut learner.norm);
+        learner.opt_actor.minimize(&b.actor);
+        for (now, before) in tensors(&learner.vs, Group::WorldModel).iter().zip(&wm_before) {
+            assert!(now.equal(before), "the actor loss moved a world-model weight");
+            assert!(!now.grad().defined() || now.grad().abs().sum(Kind::Float).double_value(&[]) == 0.0);
+        }
+        let moved = actor_params.iter().zip(&actor_before).any(|(now, before)| !now.equal(before));
+        assert!(moved, "the actor loss did not move the actor");
+    }
+
+    #[test]
+    fn train_step_runs_for_discrete_pixels() {
+        let _rng = crate::torch_rng_lock();
+        tch::manual_seed(0);
+        let spec = EnvSpec {
+            obs: ObsSpec::Pixels { height: 32, width: 32, channels: 1 },
+            action: ActionSpace::Discrete { n: 4 },
+        };
+        let mut learner = Learner::new(&tiny(), &spec, None);
+        let ep = Episode {
+            obs: Frames::U8((0..(9 * 32 * 32)).map(|i| (i % 251) as u8).collect()),
+            actions: (0..8).flat_map(|t| { let mut v = vec![0.0; 4]; v[t % 4] = 1.0; v }).collect(),
+            inputs: (0..32).map(|i| (i as f32 * 0.1).sin()).collect(),
+            rewards: (0..8).map(|t| t as f32).collect(),
+            terminated: true,
+            truncated: false,
+        };
+        let batch = assemble(&[(std::sync::Arc::new(ep), 0)], 8, &spec, Device::Cpu);
+        for _ in 0..3 {
+            let terms = learner.train_step(&batch).unwrap();
+            assert!(terms.values().all(|v| v.is_finite()), "{terms:?}");
+        }
+    }
+
+    #[test]
+    fn checkpoint_round_trip_gives_identical_actions_and_training() {
+        let _rng = crate::torch_rng_lock();
+        tch::set_num_threads(1);
+        tch::manual_seed(0);
+        let spec = vector_spec();
+        let cfg = tiny();
+        let mut learner = Learner::new(&cfg, &spec, None);
+        let batch = synthetic_batch(&spec, 3, 4, 8);
+        for _ in 0..3 {
+            learner.train_step(&batch).unwrap();
+        }
+        let dir = std::env::temp_dir().join(format!("reswm-ckpt-test-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let counters = Counters { gradient_steps: 3, model_version: 1, ..Counters::default() };
+        let path = learner.save(&dir, &counters).unwrap();
+        assert_eq!(Learner::latest(&dir).unwrap(), Some(path.clone()));
+        let (mut loaded, back) = Learner::load(&path, &cfg).unwrap();
+        assert_eq!(back.gradient_steps, 3);
+        assert_eq!(loaded.norm, learner.norm);
+
+        let act = |l: &Learner| {
+            tch::manual_seed(42);
+            let obs = Tensor::from_slice(&[0.1f32, -0.2, 0.3, 0.5, 0.5, 0.5]).view([2, 3]);
+            let state = l.model.rssm.initial(2, Device::Cpu);
+            let zeros = Tensor::zeros([2, 2], (Kind::Float, Device::Cpu));
+            let det = Tensor::from_slice(&[false, true]);
+            let out = tch::no_grad(|| {
+                l.model.act(&ActInput {
+                    obs: &obs,
+                    prev_obs: &obs,
+                    prev_state: &state,
+                    prev_input: &zeros,
+                    prev_action: &zeros,
+                    deterministic: &det,
+                })
+            });
+            Vec::<f32>::try_from(out.action.view([-1])).unwrap()
+        };
+        assert_eq!(act(&learner), act(&loaded));
+        // Optimiser moments came back too: the next step is the same step.
+        tch::manual_seed(7);
+        let a = learner.train_step(&batch).unwrap();
+        tch::manual_seed(7);
+        let b = loaded.train_step(&batch).unwrap();
+        assert_eq!(a, b);
+
+        // Another model's checkpoint is refused with the difference named.
+        let mut other = cfg.clone();
+        other.model.deter += 1;
+        let err = Learner::load(&path, &other).err().expect("refused");
+        assert!(format!("{err:#}").contains("model config differs"), "{err:#}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
