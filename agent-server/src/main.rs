@@ -62,7 +62,15 @@ struct Args {
     print_config: bool,
 }
 
-fn main() -> Result<()> {
+fn main() {
+    // Errors as one readable line (with their causes), not a backtrace.
+    if let Err(err) = run() {
+        eprintln!("agent-server: error: {err:#}");
+        std::process::exit(1);
+    }
+}
+
+fn run() -> Result<()> {
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
@@ -117,7 +125,7 @@ async fn serve(addr: SocketAddr, cfg: Config, checkpoint_dir: Option<PathBuf>) -
         Trainer::spawn(cfg.clone(), checkpoint_dir, resumed, replay.clone(), stats.clone(), mailbox.clone());
     let (engine, acting_thread) =
         Engine::spawn(cfg.clone(), replay, stats.clone(), mailbox, trainer_handle.clone(), acting_start);
-    let service = AgentService::new(engine, trainer_handle, stats, cfg.preset.clone());
+    let service = AgentService::new(engine, trainer_handle, stats, cfg.clone());
 
     let listener = tokio::net::TcpListener::bind(addr).await.with_context(|| format!("binding {addr}"))?;
     let local = listener.local_addr()?;

@@ -4,6 +4,7 @@ use std::sync::Arc;
 
 use tonic::{Request, Response, Status};
 
+use crate::config::Config;
 use crate::engine::{Command, EngineHandle, RawObs, TransitionIn};
 use crate::error::Error;
 use crate::learn::learner::Learner;
@@ -16,12 +17,12 @@ pub struct AgentService {
     engine: EngineHandle,
     trainer: TrainerHandle,
     stats: Arc<Stats>,
-    preset: String,
+    cfg: Config,
 }
 
 impl AgentService {
-    pub fn new(engine: EngineHandle, trainer: TrainerHandle, stats: Arc<Stats>, preset: String) -> Self {
-        AgentService { engine, trainer, stats, preset }
+    pub fn new(engine: EngineHandle, trainer: TrainerHandle, stats: Arc<Stats>, cfg: Config) -> Self {
+        AgentService { engine, trainer, stats, cfg }
     }
 }
 
@@ -120,7 +121,9 @@ impl Agent for AgentService {
             spec,
             losses: trainer.losses.into_iter().map(|(k, v)| (k, v as f32)).collect(),
             train_ratio: s.train_ratio(),
-            preset: self.preset.clone(),
+            preset: self.cfg.preset.clone(),
+            target_train_ratio: self.cfg.train.train_ratio,
+            prefill_steps: self.cfg.train.prefill_steps,
         }))
     }
 

@@ -166,6 +166,15 @@ class AgentClient:
     def status(self) -> pb.StatusReply:
         return self._stub.Status(pb.StatusRequest(), timeout=self.timeout)
 
+    def save_checkpoint(self) -> pb.SaveCheckpointReply:
+        """Writes a checkpoint into the server's --checkpoint-dir."""
+        return self._stub.SaveCheckpoint(pb.SaveCheckpointRequest(), timeout=self.timeout)
+
+    def load_checkpoint(self, path: str) -> int:
+        """Loads a checkpoint folder (or a checkpoint dir's latest); returns the new model version."""
+        reply = self._stub.LoadCheckpoint(pb.LoadCheckpointRequest(path=str(path)), timeout=self.timeout)
+        return int(reply.model_version)
+
     def close(self) -> None:
         self._channel.close()
 

@@ -1,0 +1,98 @@
+"""Checkpoints over RPC and across restarts, against the real server."""
+import pathlib
+import time
+
+import grpc
+import numpy as np
+import pytest
+
+import reswm_envs
+from reswm_client import AgentClient
+
+from test_end_to_end import run_episode
+
+
+def train_a_little(client, steps=200, min_gradient_steps=10):
+    env = reswm_envs.make("dmc/cartpole-swingup", obs_type="state")
+    agent = client.open_session(env.observation_space, env.action_space)
+    run_episode(agent, env, seed=0, max_steps=steps)
+    deadline = time.monotonic() + 30
+    while client.status().gradient_steps < min_gradient_steps and time.monotonic() < deadline:
+        time.sleep(0.1)
+    return env
+
+
+def eval_actions(client, env, n=20):
+    agent = client.open_session(env.observation_space, env.action_space, eval=True)
+    records, _ = run_episode(agent, env, seed=5, max_steps=n)
+    return np.array([r.action for r, _ in records])
+
+
+def test_save_over_rpc_and_resume_after_restart(server_factory, tmp_path):
+    ckpt = tmp_path / "ckpt"
+    server = server_factory(args=["--checkpoint-dir", str(ckpt)])
+    with AgentClient(server.address) as c:
+        env = train_a_little(c)
+        reply = c.save_checkpoint()
+        path = pathlib.Path(reply.path)
+        assert path.parent == ckpt and reply.gradient_steps >= 10
+        assert {"weights.ot", "optim.ot", "meta.toml", "config.toml"} <= {p.name for p in path.iterdir()}
+        assert (ckpt / "latest").read_text().strip() == path.name
+    server.stop()  # SIGTERM writes a final checkpoint
+    assert server.wait_for("checkpoint .* at gradient step", timeout=1)
+    final = (ckpt / "latest").read_text().strip()
+    final_steps = int(final.removeprefix("ckpt-"))
+
+    traces = []
+    for _ in range(2):
+        again = server_factory(args=["--checkpoint-dir", str(ckpt)])
+        with AgentClient(again.address) as c:
+            s = c.status()
+            # Counters come back as they were at the final checkpoint.
+            assert s.steps_ingested == 200
+            assert s.gradient_steps == final_steps
+            assert s.spec.observation.shape == [5]
+            # No session yet, and yet the model is there: it acts with the saved weights.
+            traces.append(eval_actions(c, env))
+        # Stop without training further, so the second start finds the same checkpoint.
+        again.proc.kill()
+        again.proc.wait()
+    np.testing.assert_array_equal(traces[0], traces[1])
+
+
+def test_load_over_rpc_replaces_the_weights(server_factory, tmp_path):
+    ckpt = tmp_path / "ckpt"
+    server = server_factory(args=["--checkpoint-dir", str(ckpt)])
+    with AgentClient(server.address) as c:
+        env = train_a_little(c)
+        saved = c.save_checkpoint()
+        version = c.load_checkpoint(saved.path)
+        assert version > 0
+        # The next action is chosen by the loaded weights, under their new version.
+        agent = c.open_session(env.observation_space, env.action_space, eval=True)
+        agent.act(env.reset(seed=0)[0])
+        assert agent.last.policy_version == version
+        # A checkpoint dir stands for its latest checkpoint.
+        assert c.load_checkpoint(str(ckpt)) > version
+        with pytest.raises(grpc.RpcError) as err:
+            c.load_checkpoint(str(tmp_path / "nothing-here"))
+        assert err.value.code() == grpc.StatusCode.NOT_FOUND
+
+
+def test_save_without_a_checkpoint_dir_is_a_precondition_failure(client):
+    train_a_little(client, steps=80, min_gradient_steps=1)
+    with pytest.raises(grpc.RpcError) as err:
+        client.save_checkpoint()
+    assert err.value.code() == grpc.StatusCode.FAILED_PRECONDITION
+    assert "--checkpoint-dir" in err.value.details()
+
+
+def test_a_checkpoint_of_another_model_is_refused_at_start(server_factory, tmp_path):
+    ckpt = tmp_path / "ckpt"
+    server = server_factory(args=["--checkpoint-dir", str(ckpt)])
+    with AgentClient(server.address) as c:
+        train_a_little(c, steps=80, min_gradient_steps=1)
+        c.save_checkpoint()
+    server.stop()
+    with pytest.raises(RuntimeError, match="model config differs"):
+        server_factory(args=["--checkpoint-dir", str(ckpt), "--set", "model.deter=48"])
