@@ -345,12 +345,7 @@ impl Engine {
                 }
             }
         }
-        let cat_state = State {
-            deter: Tensor::cat(&states.iter().map(|s| &s.deter).collect::<Vec<_>>(), 0),
-            stoch: Tensor::cat(&states.iter().map(|s| &s.stoch).collect::<Vec<_>>(), 0),
-            mean: Tensor::cat(&states.iter().map(|s| &s.mean).collect::<Vec<_>>(), 0),
-            std: Tensor::cat(&states.iter().map(|s| &s.std).collect::<Vec<_>>(), 0),
-        };
+        let cat_state = State::cat(&states);
         let det: Vec<bool> = items.iter().map(|(id, _)| self.sessions[id].eval).collect();
         let obs_b = Tensor::cat(&obs, 0);
         let prev_action_b = Tensor::cat(&prev_actions, 0);
@@ -381,12 +376,7 @@ impl Engine {
             let i = i as i64;
             let session = self.sessions.get_mut(&id).expect("checked");
             session.carry = Some(Carry {
-                state: State {
-                    deter: out.state.deter.narrow(0, i, 1),
-                    stoch: out.state.stoch.narrow(0, i, 1),
-                    mean: out.state.mean.narrow(0, i, 1),
-                    std: out.state.std.narrow(0, i, 1),
-                },
+                state: out.state.row(i),
                 prev_input: out.residual.narrow(0, i, 1),
                 prev_action: out.action.narrow(0, i, 1),
                 prev_obs: o,

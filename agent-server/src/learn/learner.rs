@@ -73,16 +73,8 @@ impl Learner {
         terms.insert("wm/grad_norm".into(), self.opt_model.minimize(&wm_loss));
 
         // Every posterior state of the window starts a rollout, with its a_{t-1}.
-        let post = roll.post.detach();
-        let n = post.deter.size()[0] * post.deter.size()[1];
-        let flat = |x: &Tensor| x.reshape([n, -1]);
-        let start = model::rssm::State {
-            deter: flat(&post.deter),
-            stoch: flat(&post.stoch),
-            mean: flat(&post.mean),
-            std: flat(&post.std),
-        };
-        let imag = imagine(&self.model, &start, &flat(&batch.prev_action), t.horizon);
+        let start = roll.post.detach().flatten_batch();
+        let imag = imagine(&self.model, &start, &batch.prev_action.flatten(0, 1), t.horizon);
         let b = losses::behavior_losses(&self.model, &imag, t, &mut self.norm);
         terms.extend(b.terms);
         ensure_finite(&terms, "behaviour")?;
@@ -294,15 +286,8 @@ pub(crate) mod tests {
         let mut learner = Learner::new(&tiny(), &spec, None);
         let batch = synthetic_batch(&spec, 2, 4, 8);
         let (_, roll, _) = losses::world_model_loss(&learner.model, &batch, &learner.cfg.train);
-        let post = roll.post.detach();
-        let flat = |x: &Tensor| x.reshape([32, -1]);
-        let start = model::rssm::State {
-            deter: flat(&post.deter),
-            stoch: flat(&post.stoch),
-            mean: flat(&post.mean),
-            std: flat(&post.std),
-        };
-        let imag = imagine(&learner.model, &start, &flat(&batch.prev_action), 5);
+        let start = roll.post.detach().flatten_batch();
+        let imag = imagine(&learner.model, &start, &batch.prev_action.flatten(0, 1), 5);
         let actor_params = tensors(&learner.vs, Group::Actor);
         // s_1 depends on the actor only through δa_0 and the transition.
         let through_dynamics = Tensor::run_backward(&[imag.feat.get(1).sum(Kind::Float)], &actor_params, true, false);

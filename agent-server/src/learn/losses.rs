@@ -41,10 +41,6 @@ pub struct Rollout {
     pub prior: State,
 }
 
-fn stack(states: &[State], f: impl Fn(&State) -> &Tensor) -> Tensor {
-    Tensor::stack(&states.iter().map(f).collect::<Vec<_>>(), 1)
-}
-
 /// Runs the ODL and the RSSM posterior over a replayed window, starting from the
 /// zero state (as acting does at an episode's first step).
 pub fn observe(m: &ResWm, batch: &Batch) -> Rollout {
@@ -65,13 +61,7 @@ pub fn observe(m: &ResWm, batch: &Batch) -> Rollout {
         priors.push(prior);
         posts.push(post);
     }
-    let stack_all = |v: &[State]| State {
-        deter: stack(v, |s| &s.deter),
-        stoch: stack(v, |s| &s.stoch),
-        mean: stack(v, |s| &s.mean),
-        std: stack(v, |s| &s.std),
-    };
-    Rollout { post: stack_all(&posts), prior: stack_all(&priors) }
+    Rollout { post: State::stack_time(&posts), prior: State::stack_time(&priors) }
 }
 
 /// The world model's loss and its terms (as plain numbers, for status).

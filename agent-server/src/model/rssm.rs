@@ -23,21 +23,37 @@ impl State {
     }
 
     pub fn shallow(&self) -> State {
-        State {
-            deter: self.deter.shallow_clone(),
-            stoch: self.stoch.shallow_clone(),
-            mean: self.mean.shallow_clone(),
-            std: self.std.shallow_clone(),
-        }
+        self.map(|t| t.shallow_clone())
+    }
+
+    fn map(&self, f: impl Fn(&Tensor) -> Tensor) -> State {
+        State { deter: f(&self.deter), stoch: f(&self.stoch), mean: f(&self.mean), std: f(&self.std) }
+    }
+
+    /// [B, L, ...] → [B·L, ...], e.g. to start one imagined rollout per posterior state.
+    pub fn flatten_batch(&self) -> State {
+        self.map(|t| t.flatten(0, 1))
+    }
+
+    /// Row `i` of a batch, as a batch of one.
+    pub fn row(&self, i: i64) -> State {
+        self.map(|t| t.narrow(0, i, 1))
+    }
+
+    /// Concatenates batches along the batch dimension.
+    pub fn cat(states: &[State]) -> State {
+        let part = |f: fn(&State) -> &Tensor| Tensor::cat(&states.iter().map(f).collect::<Vec<_>>(), 0);
+        State { deter: part(|s| &s.deter), stoch: part(|s| &s.stoch), mean: part(|s| &s.mean), std: part(|s| &s.std) }
+    }
+
+    /// Stacks per-step batches [B, ...] into [B, L, ...].
+    pub fn stack_time(states: &[State]) -> State {
+        let part = |f: fn(&State) -> &Tensor| Tensor::stack(&states.iter().map(f).collect::<Vec<_>>(), 1);
+        State { deter: part(|s| &s.deter), stoch: part(|s| &s.stoch), mean: part(|s| &s.mean), std: part(|s| &s.std) }
     }
 
     pub fn detach(&self) -> State {
-        State {
-            deter: self.deter.detach(),
-            stoch: self.stoch.detach(),
-            mean: self.mean.detach(),
-            std: self.std.detach(),
-        }
+        self.map(|t| t.detach())
     }
 }
 
