@@ -4,10 +4,18 @@
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 
+/// Model sizes: complete configs. Exactly one comes first in `--preset`.
 const PRESETS: &[(&str, &str)] = &[
     ("tiny", include_str!("../presets/tiny.toml")),
     ("cpu", include_str!("../presets/cpu.toml")),
     ("paper", include_str!("../presets/paper.toml")),
+];
+
+/// Task presets: partial configs laid over a size, e.g. `--preset cpu,dmc-proprio`.
+const TASK_PRESETS: &[(&str, &str)] = &[
+    ("dmc-vision", include_str!("../presets/dmc-vision.toml")),
+    ("dmc-proprio", include_str!("../presets/dmc-proprio.toml")),
+    ("atari", include_str!("../presets/atari.toml")),
 ];
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -22,9 +30,46 @@ pub struct Config {
     pub act: ActConfig,
 }
 
+/// The paper's ablations, as switches of one code path.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Variant {
+    /// V4: residual policy, ODL, both residual regularizers.
+    Full,
+    /// V1: the policy outputs `a_t`; the transition sees `a_t`; no residual regularizers.
+    Absolute,
+    /// V2: `z_t = LN(FC(f(o_t)))`.
+    NoOdl,
+    /// V3: neither residual regularizer.
+    NoReg,
+}
+
+impl Variant {
+    pub fn residual_actions(self) -> bool {
+        self != Variant::Absolute
+    }
+    pub fn difference_encoder(self) -> bool {
+        self != Variant::NoOdl
+    }
+    pub fn regularized(self) -> bool {
+        matches!(self, Variant::Full | Variant::NoOdl)
+    }
+    pub fn name(self) -> &'static str {
+        match self {
+            Variant::Full => "full",
+            Variant::Absolute => "absolute",
+            Variant::NoOdl => "no-odl",
+            Variant::NoReg => "no-reg",
+        }
+    }
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ModelConfig {
+    pub variant: Variant,
+    /// Give the transition `a_{t-1}` beside its action input.
+    pub transition_prev_action: bool,
     pub cnn_depth: i64,
     pub mlp_units: i64,
     pub mlp_layers: i64,
@@ -89,12 +134,31 @@ impl Config {
         Self::load(name, None, &[])
     }
 
-    /// Preset, then the overlay file, then each `key.path=value` in order.
-    pub fn load(preset: &str, overlay: Option<&std::path::Path>, sets: &[String]) -> Result<Self> {
-        let Some((_, text)) = PRESETS.iter().find(|(n, _)| *n == preset) else {
-            bail!("unknown preset {preset:?}; expected one of {:?}", Self::preset_names());
+    pub fn task_preset_names() -> Vec<&'static str> {
+        TASK_PRESETS.iter().map(|(n, _)| *n).collect()
+    }
+
+    /// `presets` is a size preset, optionally followed by task presets
+    /// (`cpu,dmc-proprio`); then the overlay file, then each `key.path=value` in order.
+    pub fn load(presets: &str, overlay: Option<&std::path::Path>, sets: &[String]) -> Result<Self> {
+        let mut names = presets.split(',').map(str::trim);
+        let size = names.next().unwrap_or_default();
+        let Some((_, text)) = PRESETS.iter().find(|(n, _)| *n == size) else {
+            bail!(
+                "unknown size preset {size:?}; expected one of {:?}, optionally followed by task presets {:?} \
+                 (e.g. cpu,dmc-proprio)",
+                Self::preset_names(),
+                Self::task_preset_names()
+            );
         };
         let mut value: toml::Table = toml::from_str(text).context("built-in preset")?;
+        for task in names {
+            let Some((_, text)) = TASK_PRESETS.iter().find(|(n, _)| *n == task) else {
+                bail!("unknown task preset {task:?}; expected one of {:?}", Self::task_preset_names());
+            };
+            merge(&mut value, toml::from_str(text).context("built-in task preset")?);
+        }
+        value.insert("preset".into(), toml::Value::String(presets.to_string()));
         if let Some(path) = overlay {
             let text = std::fs::read_to_string(path)
                 .with_context(|| format!("reading config {}", path.display()))?;
@@ -229,6 +293,22 @@ mod tests {
         assert!(err.to_string().contains("batchsize"), "{err}");
         let err = Config::load("tiny", None, &["train.batch_size=0".into()]).unwrap_err();
         assert!(format!("{err:#}").contains("batch_size"), "{err:#}");
+    }
+
+    #[test]
+    fn task_presets_lay_over_a_size() {
+        for task in Config::task_preset_names() {
+            let cfg = Config::load(&format!("tiny,{task}"), None, &[]).unwrap();
+            assert_eq!(cfg.preset, format!("tiny,{task}"));
+            assert_eq!(cfg.model.deter, Config::preset("tiny").unwrap().model.deter);
+        }
+        let cfg = Config::load("cpu,dmc-proprio", None, &[]).unwrap();
+        assert_eq!(cfg.train.train_ratio, 256.0);
+        assert!(Config::load("dmc-proprio", None, &[]).is_err());
+        assert!(Config::load("cpu,dmc-nothing", None, &[]).is_err());
+        let cfg = Config::load("tiny", None, &["model.variant=no-odl".into()]).unwrap();
+        assert_eq!(cfg.model.variant, Variant::NoOdl);
+        assert!(Config::load("tiny", None, &["model.variant=half".into()]).is_err());
     }
 
     #[test]

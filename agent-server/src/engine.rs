@@ -336,11 +336,10 @@ impl Engine {
                     prev_obs.push(c.prev_obs.shallow_clone());
                 }
                 None => {
-                    // Episode start: zero state, a_{-1} = 0, and o_{-1} = o_0.
+                    // Episode start: zero state, a_{-1} = 0, u_{-1} = 0 and o_{-1} = o_0.
                     states.push(acting.model.rssm.initial(1, self.device));
-                    let zeros = Tensor::zeros([1, a], (Kind::Float, self.device));
-                    prev_inputs.push(zeros.shallow_clone());
-                    prev_actions.push(zeros);
+                    prev_inputs.push(Tensor::zeros([1, acting.model.input_dim], (Kind::Float, self.device)));
+                    prev_actions.push(Tensor::zeros([1, a], (Kind::Float, self.device)));
                     prev_obs.push(o.shallow_clone());
                 }
             }
@@ -361,6 +360,8 @@ impl Engine {
         });
         let action_rows: Vec<f32> = to_vec(&out.action);
         let residual_rows: Vec<f32> = to_vec(&out.residual);
+        let input_rows: Vec<f32> = to_vec(&out.input);
+        let u = acting.model.input_dim as usize;
         let version = acting.version;
         let mut replies = Vec::with_capacity(items.len());
         for (i, ((id, raw), o)) in items.into_iter().zip(obs).enumerate() {
@@ -377,7 +378,7 @@ impl Engine {
             let session = self.sessions.get_mut(&id).expect("checked");
             session.carry = Some(Carry {
                 state: out.state.row(i),
-                prev_input: out.residual.narrow(0, i, 1),
+                prev_input: out.input.narrow(0, i, 1),
                 prev_action: out.action.narrow(0, i, 1),
                 prev_obs: o,
             });
@@ -385,7 +386,7 @@ impl Engine {
             if let Some(ep) = &mut session.episode {
                 ep.obs.extend(&raw.into_frames());
                 ep.actions.extend_from_slice(&action);
-                ep.inputs.extend_from_slice(&resid);
+                ep.inputs.extend_from_slice(&input_rows[i as usize * u..(i as usize + 1) * u]);
             }
             replies.push(ActionOut { session: id, action, residual: resid, env_action, discrete, version });
         }

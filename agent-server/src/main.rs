@@ -32,7 +32,8 @@ struct Args {
     #[arg(long)]
     allow_remote: bool,
 
-    /// Built-in config preset: tiny (tests), cpu (default) or paper.
+    /// Built-in presets: a model size (tiny for tests, cpu, paper), optionally followed
+    /// by task presets (dmc-vision, dmc-proprio, atari), e.g. --preset cpu,dmc-proprio.
     #[arg(long, default_value = "cpu")]
     preset: String,
 
@@ -40,13 +41,18 @@ struct Args {
     #[arg(long)]
     config: Option<PathBuf>,
 
-    /// Override one config value, e.g. --set train.batch_size=8 (repeatable; applied last).
+    /// Override one config value, e.g. --set train.batch_size=8 or --set model.variant=absolute
+    /// (variants: full, absolute, no-odl, no-reg; repeatable; applied last).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     sets: Vec<String>,
 
     /// Shortcut for --set seed=N.
     #[arg(long)]
     seed: Option<u64>,
+
+    /// Shortcut for --set model.variant=...: full, absolute, no-odl or no-reg.
+    #[arg(long)]
+    variant: Option<String>,
 
     /// Shortcut for --set device=...: cpu, cuda or auto.
     #[arg(long)]
@@ -82,6 +88,9 @@ fn run() -> Result<()> {
     let mut sets = args.sets.clone();
     if let Some(seed) = args.seed {
         sets.push(format!("seed={seed}"));
+    }
+    if let Some(variant) = &args.variant {
+        sets.push(format!("model.variant=\"{variant}\""));
     }
     if let Some(device) = &args.device {
         sets.push(format!("device=\"{device}\""));

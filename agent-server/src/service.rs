@@ -124,6 +124,8 @@ impl Agent for AgentService {
             preset: self.cfg.preset.clone(),
             target_train_ratio: self.cfg.train.train_ratio,
             prefill_steps: self.cfg.train.prefill_steps,
+            variant: self.cfg.model.variant.name().to_string(),
+            config_toml: self.cfg.to_toml(),
         }))
     }
 

@@ -1,10 +1,9 @@
-//! Imagined rollouts in the residual-action space: from start states `s_0` with
-//! their previous actions `a_{-1}`, the actor draws `δa_k`, the env action
-//! `a_k = tanh(a_{k-1} + δa_k)` is carried along, and the transition sees `δa_k`.
+//! Imagined rollouts in the policy's action space: from start states `s_0` with
+//! their previous actions `a_{-1}`, the actor draws `δa_k` (or `a_k` in `absolute`),
+//! `a_k = tanh(a_{k-1} + δa_k)` is carried along, and the transition steps on `u_k`.
 use tch::{Kind, Tensor};
 
 use crate::model::actor::PolicyDist;
-use crate::model::residual;
 use crate::model::rssm::State;
 use crate::model::ResWm;
 
@@ -12,7 +11,7 @@ use crate::model::ResWm;
 #[derive(Debug)]
 pub enum Policy {
     Gaussian { mean: Tensor, std: Tensor },
-    /// `logits` composed, `residual` the δℓ part; `index` [H, N] the drawn actions.
+    /// `logits` composed, `residual` the network's δℓ; `index` [H, N] the drawn actions.
     Categorical { logits: Tensor, residual: Tensor, index: Tensor },
 }
 
@@ -20,49 +19,63 @@ pub enum Policy {
 pub struct Imagination {
     pub feat: Tensor,        // [H+1, N, F]: s_0 … s_H
     pub prev_action: Tensor, // [H+1, N, A]: a_{k-1} beside s_k
-    pub residual: Tensor,    // [H, N, A]: δa_k (reparametrised) or δℓ_k
+    pub residual: Tensor,    // [H, N, A]: δa_k (reparametrised) or δℓ_k, as the actor reports it
+    pub input: Tensor,       // [H, N, U]: u_k, what the transition and the reward head see
     pub policy: Policy,
 }
 
-/// Rolls the actor and the prior for `horizon` steps. Gradients flow from the
-/// features back into the actor through the dynamics (for continuous actions);
-/// the start states are detached.
+/// Rolls the actor and the prior for `horizon` steps. For continuous actions the
+/// sample is reparametrised, so gradients flow from the features back into the actor
+/// through the dynamics; the start states are detached.
 pub fn imagine(m: &ResWm, start: &State, start_prev_action: &Tensor, horizon: i64) -> Imagination {
+    let n = start.deter.size()[0];
+    let stochastic = Tensor::zeros([n], (Kind::Bool, start.deter.device()));
     let mut state = start.detach();
     let mut prev = start_prev_action.detach();
-    let (mut feats, mut prevs, mut residuals) = (vec![state.feat()], vec![prev.shallow_clone()], vec![]);
-    let (mut a_, mut b_, mut c_) = (vec![], vec![], vec![]);
+    let (mut feats, mut prevs) = (vec![state.feat()], vec![prev.shallow_clone()]);
+    let (mut residuals, mut inputs, mut dists, mut actions) = (vec![], vec![], vec![], vec![]);
     for _ in 0..horizon {
         let feat = feats.last().expect("non-empty").shallow_clone();
-        let (res, action) = match m.actor.dist(&feat, &prev) {
-            PolicyDist::Gaussian { mean, std } => {
-                let res = &mean + &std * mean.randn_like();
-                let action = residual::compose(&prev, &res);
-                a_.push(mean);
-                b_.push(std);
-                (res, action)
-            }
-            PolicyDist::Categorical { residual: res, logits } => {
-                let n = logits.size()[1];
-                let index = logits.detach().softmax(-1, Kind::Float).multinomial(1, true).squeeze_dim(-1);
-                let action = index.one_hot(n).to_kind(Kind::Float);
-                a_.push(logits);
-                b_.push(res.shallow_clone());
-                c_.push(index);
-                (res, action)
-            }
-        };
-        state = m.rssm.img_step(&state, &res, true);
+        let dist = m.actor.dist(&feat, &prev);
+        let choice = m.actor.choose(&dist, &prev, &stochastic);
+        state = m.rssm.img_step(&state, &choice.input, true);
         feats.push(state.feat());
-        residuals.push(res);
-        prevs.push(action.shallow_clone());
-        prev = action;
+        residuals.push(choice.residual);
+        inputs.push(choice.input);
+        prevs.push(choice.action.shallow_clone());
+        prev = choice.action.shallow_clone();
+        actions.push(choice.action);
+        dists.push(dist);
     }
     let stack = |v: &[Tensor]| Tensor::stack(v, 0);
-    let policy = if c_.is_empty() {
-        Policy::Gaussian { mean: stack(&a_), std: stack(&b_) }
-    } else {
-        Policy::Categorical { logits: stack(&a_), residual: stack(&b_), index: stack(&c_) }
+    let policy = match dists.first() {
+        Some(PolicyDist::Categorical { .. }) => {
+            let (mut logits, mut res) = (vec![], vec![]);
+            for d in dists {
+                if let PolicyDist::Categorical { residual, logits: l } = d {
+                    logits.push(l);
+                    res.push(residual);
+                }
+            }
+            let index = stack(&actions).argmax(-1, false);
+            Policy::Categorical { logits: stack(&logits), residual: stack(&res), index }
+        }
+        _ => {
+            let (mut means, mut stds) = (vec![], vec![]);
+            for d in dists {
+                if let PolicyDist::Gaussian { mean, std } = d {
+                    means.push(mean);
+                    stds.push(std);
+                }
+            }
+            Policy::Gaussian { mean: stack(&means), std: stack(&stds) }
+        }
     };
-    Imagination { feat: stack(&feats), prev_action: stack(&prevs), residual: stack(&residuals), policy }
+    Imagination {
+        feat: stack(&feats),
+        prev_action: stack(&prevs),
+        residual: stack(&residuals),
+        input: stack(&inputs),
+        policy,
+    }
 }

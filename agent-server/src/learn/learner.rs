@@ -75,7 +75,7 @@ impl Learner {
         // Every posterior state of the window starts a rollout, with its a_{t-1}.
         let start = roll.post.detach().flatten_batch();
         let imag = imagine(&self.model, &start, &batch.prev_action.flatten(0, 1), t.horizon);
-        let b = losses::behavior_losses(&self.model, &imag, t, &mut self.norm);
+        let b = losses::behavior_losses(&self.model, &imag, self.cfg.model.variant, t, &mut self.norm);
         terms.extend(b.terms);
         ensure_finite(&terms, "behaviour")?;
         terms.insert("actor/grad_norm".into(), self.opt_actor.minimize(&b.actor));
@@ -167,6 +167,15 @@ struct Meta {
 
 /// A checkpoint loads only into a server whose model is configured the same way.
 pub fn check_compatible(saved: &Config, running: &Config) -> Result<()> {
+    if saved.model.variant != running.model.variant {
+        bail!(
+            "the checkpoint is of variant {:?} and this server runs variant {:?}: \
+             start the server with --set model.variant=\"{}\" to load it",
+            saved.model.variant.name(),
+            running.model.variant.name(),
+            saved.model.variant.name()
+        );
+    }
     if saved.model != running.model {
         bail!(
             "the checkpoint's model config differs from this server's:\n  checkpoint: {:?}\n  server:     {:?}",
@@ -296,7 +305,7 @@ pub(crate) mod tests {
 
         let wm_before: Vec<Tensor> = tensors(&learner.vs, Group::WorldModel).iter().map(|t| t.detach().copy()).collect();
         let actor_before: Vec<Tensor> = actor_params.iter().map(|t| t.detach().copy()).collect();
-        let b = losses::behavior_losses(&learner.model, &imag, &learner.cfg.train, &mut learner.norm);
+        let b = losses::behavior_losses(&learner.model, &imag, learner.cfg.model.variant, &learner.cfg.train, &mut learner.norm);
         learner.opt_actor.minimize(&b.actor);
         for (now, before) in tensors(&learner.vs, Group::WorldModel).iter().zip(&wm_before) {
             assert!(now.equal(before), "the actor loss moved a world-model weight");

@@ -11,7 +11,7 @@
 //!   actor   = −R_k / max(1, S)               continuous: gradient through the dynamics
 //!           = −log π(a_k)·sg(R_k − v'(s_k)) / max(1, S)   discrete: REINFORCE
 //!             − η·H[π]                         entropy bonus
-//!             + β_KL·KL(π(δa|·) ‖ N(0, σ²I)) + λ_Δ·‖δa_k‖²   residual regularizers
+//!             + β_KL·KL(π(δa|·) ‖ N(0, σ²I)) + λ_Δ·‖δa_k‖²   residual regularizers (full, no-odl)
 //!   critic  = ½(v(s_k) − sg(R_k))²
 //! S is an EMA of the 5th–95th percentile range of R (DreamerV3's return normalisation).
 //! Discrete: the KL regularizer is KL(π ‖ softmax(κ·onehot(a_{k−1}))), the pull towards
@@ -23,7 +23,7 @@ use tch::{Kind, Reduction, Tensor};
 
 use super::imagine::{Imagination, Policy};
 use super::replay::Batch;
-use crate::config::TrainConfig;
+use crate::config::{TrainConfig, Variant};
 use crate::model::nets::preprocess;
 use crate::model::rssm::State;
 use crate::model::ResWm;
@@ -165,11 +165,17 @@ pub struct BehaviorLosses {
 }
 
 /// Actor and critic losses on an imagined rollout.
-pub fn behavior_losses(m: &ResWm, imag: &Imagination, cfg: &TrainConfig, norm: &mut ReturnNorm) -> BehaviorLosses {
+pub fn behavior_losses(
+    m: &ResWm,
+    imag: &Imagination,
+    variant: Variant,
+    cfg: &TrainConfig,
+    norm: &mut ReturnNorm,
+) -> BehaviorLosses {
     let h = imag.residual.size()[0];
     let feat_now = imag.feat.narrow(0, 0, h);
     let feat_next = imag.feat.narrow(0, 1, h);
-    let reward = m.reward.forward(&Tensor::cat(&[&feat_now, &imag.residual], -1)).squeeze_dim(-1);
+    let reward = m.reward.forward(&Tensor::cat(&[&feat_now, &imag.input], -1)).squeeze_dim(-1);
     let discount = m.cont.forward(&feat_next).squeeze_dim(-1).sigmoid() * cfg.gamma;
     let target_v = m.critic_target.forward(&Tensor::cat(&[&imag.feat, &imag.prev_action], -1)).squeeze_dim(-1);
     let returns = lambda_return(&reward, &target_v, &discount, cfg.lambda);
@@ -199,9 +205,11 @@ pub fn behavior_losses(m: &ResWm, imag: &Imagination, cfg: &TrainConfig, norm: &
         }
     };
     let energy = energy_penalty(&imag.residual, cfg.energy_weight);
-    let actor = -objective - wmean(&entropy) * cfg.actor_entropy
-        + wmean(&reg_kl) * cfg.residual_kl_weight
-        + wmean(&energy);
+    let mut actor = -objective - wmean(&entropy) * cfg.actor_entropy;
+    // The regularizers act on residuals: `absolute` and `no-reg` have none.
+    if variant.regularized() {
+        actor = actor + wmean(&reg_kl) * cfg.residual_kl_weight + wmean(&energy);
+    }
 
     let value = m
         .critic

@@ -41,7 +41,7 @@ impl Frames {
 
 /// One finished episode: `len` transitions and `len + 1` observations.
 /// Step t holds `o_t`, the action `a_t` chosen at it, the transition input `u_t`
-/// (δa_t for residual variants) and the reward `r_t` that followed.
+/// (δa_t for the continuous residual variants) and the reward `r_t` that followed.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Episode {
     pub obs: Frames,
@@ -200,12 +200,14 @@ pub fn assemble(picks: &[(Arc<Episode>, usize)], len: usize, spec: &EnvSpec, dev
         ObsSpec::Pixels { .. } => Frames::U8(Vec::with_capacity(b * (len + 1) * n)),
         ObsSpec::Vector { .. } => Frames::F32(Vec::with_capacity(b * (len + 1) * n)),
     };
+    // u_t's width: the action's, or twice it when the transition also sees a_{t-1}.
+    let u = picks.first().map(|(ep, _)| ep.inputs.len() / ep.len().max(1)).unwrap_or(a);
     let cap = b * len;
-    let (mut prev_input, mut prev_action) = (Vec::with_capacity(cap * a), Vec::with_capacity(cap * a));
-    let (mut input, mut action) = (Vec::with_capacity(cap * a), Vec::with_capacity(cap * a));
+    let (mut prev_input, mut prev_action) = (Vec::with_capacity(cap * u), Vec::with_capacity(cap * a));
+    let (mut input, mut action) = (Vec::with_capacity(cap * u), Vec::with_capacity(cap * a));
     let (mut reward, mut valid, mut cont, mut is_first) =
         (Vec::with_capacity(cap), Vec::with_capacity(cap), Vec::with_capacity(cap), Vec::with_capacity(cap));
-    let zeros = vec![0f32; a];
+    let (zeros_a, zeros_u) = (vec![0f32; a], vec![0f32; u]);
     for (ep, start) in picks {
         // Frames start-1 ..= start+len-1, the one before an episode's start repeated.
         for t in (*start as isize - 1)..(*start + len) as isize {
@@ -217,23 +219,23 @@ pub fn assemble(picks: &[(Arc<Episode>, usize)], len: usize, spec: &EnvSpec, dev
             }
         }
         for t in *start..start + len {
-            let row = |v: &[f32], i: usize| v[i * a..(i + 1) * a].to_vec();
+            let row = |v: &[f32], i: usize, w: usize| v[i * w..(i + 1) * w].to_vec();
             if t == 0 {
-                prev_input.extend_from_slice(&zeros);
-                prev_action.extend_from_slice(&zeros);
+                prev_input.extend_from_slice(&zeros_u);
+                prev_action.extend_from_slice(&zeros_a);
             } else {
-                prev_input.extend(row(&ep.inputs, t - 1));
-                prev_action.extend(row(&ep.actions, t - 1));
+                prev_input.extend(row(&ep.inputs, t - 1, u));
+                prev_action.extend(row(&ep.actions, t - 1, a));
             }
             if t < ep.len() {
-                input.extend(row(&ep.inputs, t));
-                action.extend(row(&ep.actions, t));
+                input.extend(row(&ep.inputs, t, u));
+                action.extend(row(&ep.actions, t, a));
                 reward.push(ep.rewards[t]);
                 valid.push(1f32);
                 cont.push(1f32);
             } else {
-                input.extend_from_slice(&zeros);
-                action.extend_from_slice(&zeros);
+                input.extend_from_slice(&zeros_u);
+                action.extend_from_slice(&zeros_a);
                 reward.push(0f32);
                 valid.push(0f32);
                 cont.push(if ep.terminated { 0f32 } else { 1f32 });
@@ -251,15 +253,15 @@ pub fn assemble(picks: &[(Arc<Episode>, usize)], len: usize, spec: &EnvSpec, dev
     }
     .view(frame_shape.as_slice())
     .to_device(device);
-    let mat = |v: Vec<f32>| Tensor::from_slice(&v).view([bl, len as i64, a as i64]).to_device(device);
+    let mat = |v: Vec<f32>, w: usize| Tensor::from_slice(&v).view([bl, len as i64, w as i64]).to_device(device);
     let col = |v: Vec<f32>| Tensor::from_slice(&v).view([bl, len as i64]).to_device(device);
     Batch {
         obs: frames.narrow(1, 1, len as i64),
         prev_obs: frames.narrow(1, 0, len as i64),
-        prev_input: mat(prev_input),
-        prev_action: mat(prev_action),
-        input: mat(input),
-        action: mat(action),
+        prev_input: mat(prev_input, u),
+        prev_action: mat(prev_action, a),
+        input: mat(input, u),
+        action: mat(action, a),
         reward: col(reward),
         valid: col(valid),
         cont: col(cont),

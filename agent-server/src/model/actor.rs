@@ -1,9 +1,10 @@
-//! The residual policy `π(δa_t | s_t, a_{t-1})`.
+//! The policy `π(· | s_t, a_{t-1})`.
 //!
-//! Continuous: a diagonal Gaussian over `δa_t`; its std is squashed into
-//! `[actor_min_std, actor_max_std]` (DreamerV3's parametrisation). Discrete: the
-//! network outputs residual logits `δℓ_t`, composed with the previous action in
-//! [`residual::compose_logits`].
+//! Continuous: a diagonal Gaussian whose std is squashed into
+//! `[actor_min_std, actor_max_std]` (DreamerV3's parametrisation). In the residual
+//! variants it is the law of `δa_t`; in `absolute` that of the pre-tanh action.
+//! Discrete: the network's logits are the residual `δℓ_t`, composed with the previous
+//! action in [`residual::compose_logits`] (or used as they are in `absolute`).
 use tch::nn::{self, Module};
 use tch::{Kind, Tensor};
 
@@ -15,6 +16,8 @@ use crate::config::ModelConfig;
 pub struct Actor {
     net: Mlp,
     discrete: bool,
+    residual: bool,
+    prev_in_transition: bool,
     min_std: f64,
     max_std: f64,
     pub kappa: f64,
@@ -24,15 +27,20 @@ pub struct Actor {
 #[derive(Debug)]
 pub enum PolicyDist {
     Gaussian { mean: Tensor, std: Tensor },
-    /// `residual` is δℓ; `logits` the composed ones actions are drawn from.
+    /// `residual` is the network's output δℓ; `logits` the composed ones actions are drawn from.
     Categorical { residual: Tensor, logits: Tensor },
 }
 
-/// What the policy chose: the residual, and the action after composition.
+/// What the policy chose at one step.
 #[derive(Debug)]
 pub struct Choice {
-    pub residual: Tensor,
+    /// `a_t`: in (-1, 1) for continuous, one-hot for discrete.
     pub action: Tensor,
+    /// What the reply reports as the residual: δa_t, or δℓ_t for discrete; in
+    /// `absolute`, the change `a_t − a_{t−1}`.
+    pub residual: Tensor,
+    /// What the transition and the reward head see (see [`residual::transition_input`]).
+    pub input: Tensor,
 }
 
 impl Actor {
@@ -41,6 +49,8 @@ impl Actor {
         Actor {
             net: Mlp::new(vs, feat + action_dim, cfg.mlp_units, cfg.mlp_layers, out),
             discrete,
+            residual: cfg.variant.residual_actions(),
+            prev_in_transition: cfg.transition_prev_action,
             min_std: cfg.actor_min_std,
             max_std: cfg.actor_max_std,
             kappa: cfg.discrete_kappa,
@@ -50,7 +60,11 @@ impl Actor {
     pub fn dist(&self, feat: &Tensor, prev_action: &Tensor) -> PolicyDist {
         let out = self.net.forward(&Tensor::cat(&[feat, prev_action], -1));
         if self.discrete {
-            let logits = residual::compose_logits(prev_action, &out, self.kappa);
+            let logits = if self.residual {
+                residual::compose_logits(prev_action, &out, self.kappa)
+            } else {
+                out.shallow_clone()
+            };
             PolicyDist::Categorical { residual: out, logits }
         } else {
             let parts = out.chunk(2, -1);
@@ -59,25 +73,40 @@ impl Actor {
         }
     }
 
-    /// Draws `δa_t` (or a discrete index) and composes `a_t`. Rows where
-    /// `deterministic` is true take the mode instead of a sample.
+    /// Draws from `dist` (reparametrised for continuous actions, so gradients flow
+    /// through the sample) and composes `a_t`. Rows where `deterministic` is true take
+    /// the mode instead.
     pub fn choose(&self, dist: &PolicyDist, prev_action: &Tensor, deterministic: &Tensor) -> Choice {
         let det = deterministic.view([-1, 1]);
-        match dist {
+        let (action, residual) = match dist {
             PolicyDist::Gaussian { mean, std } => {
                 let sample = mean + std * mean.randn_like();
-                let residual = mean.where_self(&det, &sample);
-                let action = residual::compose(prev_action, &residual);
-                Choice { residual, action }
+                let x = mean.where_self(&det, &sample);
+                if self.residual {
+                    (residual::compose(prev_action, &x), x)
+                } else {
+                    let action = x.tanh();
+                    let change = &action - prev_action;
+                    (action, change)
+                }
             }
             PolicyDist::Categorical { residual, logits } => {
                 let n = logits.size()[1];
-                let drawn = logits.softmax(-1, Kind::Float).multinomial(1, true);
-                let mode = logits.argmax(-1, true);
-                let index = mode.where_self(&det, &drawn);
+                let drawn = logits.detach().softmax(-1, Kind::Float).multinomial(1, true);
+                let index = logits.argmax(-1, true).where_self(&det, &drawn);
                 let action = index.squeeze_dim(-1).one_hot(n).to_kind(Kind::Float);
-                Choice { residual: residual.shallow_clone(), action }
+                let reported = if self.residual { residual.shallow_clone() } else { &action - prev_action };
+                (action, reported)
             }
-        }
+        };
+        let input = residual::transition_input(
+            &action,
+            &residual,
+            prev_action,
+            self.discrete,
+            self.residual,
+            self.prev_in_transition,
+        );
+        Choice { action, residual, input }
     }
 }

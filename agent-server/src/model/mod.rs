@@ -37,6 +37,8 @@ pub struct ResWm {
     pub critic: Mlp,
     /// Slow copy of the critic that the λ-returns bootstrap from.
     pub critic_target: Mlp,
+    /// Width of the transition's action input `u_t`.
+    pub input_dim: i64,
 }
 
 /// Which optimiser a variable belongs to, by its path in the `VarStore`.
@@ -75,7 +77,7 @@ pub struct ActInput<'a> {
     pub prev_obs: &'a Tensor,
     /// Posterior state after step t-1 (the initial state at step 0).
     pub prev_state: &'a State,
-    /// The transition's input that led to `o_t`: `δa_{t-1}` (zeros at step 0).
+    /// The transition's input `u_{t-1}` that led to `o_t` (zeros at step 0).
     pub prev_input: &'a Tensor,
     /// `a_{t-1}` (zeros at step 0).
     pub prev_action: &'a Tensor,
@@ -87,11 +89,14 @@ pub struct ActOutput {
     pub state: State,
     pub residual: Tensor,
     pub action: Tensor,
+    /// `u_t`, for the next step's transition.
+    pub input: Tensor,
 }
 
 impl ResWm {
     pub fn new(vs: nn::Path, cfg: &ModelConfig, spec: &EnvSpec) -> Self {
         let a = spec.action.dim();
+        let u = residual::input_dim(a, cfg.transition_prev_action);
         let feat = cfg.deter + cfg.stoch;
         let (units, layers) = (cfg.mlp_units, cfg.mlp_layers);
         let decoder = match spec.obs {
@@ -108,13 +113,14 @@ impl ResWm {
         ResWm {
             spec: spec.clone(),
             odl: Odl::new(&vs / "odl", &spec.obs, cfg),
-            rssm: Rssm::new(&vs / "rssm", cfg, a),
+            rssm: Rssm::new(&vs / "rssm", cfg, u),
             decoder,
-            reward: Mlp::new(&vs / "reward", feat + a, units, layers, 1),
+            reward: Mlp::new(&vs / "reward", feat + u, units, layers, 1),
             cont: Mlp::new(&vs / "cont", feat, units, layers, 1),
             actor: Actor::new(&vs / "actor", cfg, feat, a, spec.action.is_discrete()),
             critic: Mlp::new(&vs / "critic", feat + a, units, layers, 1),
             critic_target: Mlp::new(&vs / "critic_target", feat + a, units, layers, 1),
+            input_dim: u,
         }
     }
 
@@ -140,7 +146,7 @@ impl ResWm {
         };
         let dist = self.actor.dist(&state.feat(), input.prev_action);
         let choice = self.actor.choose(&dist, input.prev_action, det);
-        ActOutput { state, residual: choice.residual, action: choice.action }
+        ActOutput { state, residual: choice.residual, action: choice.action, input: choice.input }
     }
 
     /// Image (or vector) reconstruction mean from features.
@@ -227,7 +233,7 @@ mod tests {
             Tensor::rand([b, a], (Kind::Float, Device::Cpu)) * 2.0 - 1.0
         };
         let state = m.rssm.initial(b, Device::Cpu);
-        let input_action = Tensor::zeros([b, a], (Kind::Float, Device::Cpu));
+        let input_action = Tensor::zeros([b, m.input_dim], (Kind::Float, Device::Cpu));
         Inputs { obs, state, input_action, prev_action }
     }
 

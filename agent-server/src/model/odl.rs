@@ -4,7 +4,7 @@
 //!
 //! `f` and `f'` are CNNs for pixels and MLPs for vectors, with independent weights
 //! unless `shared_odl_encoder` is set. At an episode's first step the caller passes
-//! `o_{t-1} = o_t`.
+//! `o_{t-1} = o_t`. The `no-odl` variant drops the difference: `z_t = LN(FC(f(o_t)))`.
 use tch::nn::{self, Module};
 use tch::Tensor;
 
@@ -15,8 +15,9 @@ use crate::spec::ObsSpec;
 #[derive(Debug)]
 pub struct Odl {
     f: ObsNet,
-    /// `None` when `f'` shares `f`'s weights.
+    /// `None` when `f'` shares `f`'s weights (or when there is no difference to take).
     f_prev: Option<ObsNet>,
+    difference: bool,
     fc: nn::Linear,
     ln: nn::LayerNorm,
 }
@@ -25,29 +26,39 @@ impl Odl {
     pub fn new(vs: nn::Path, obs: &ObsSpec, cfg: &ModelConfig) -> Self {
         let net = |p: nn::Path| ObsNet::new(p, obs, cfg.cnn_depth, cfg.mlp_units, cfg.mlp_layers);
         let f = net(&vs / "f");
-        let f_prev = (!cfg.shared_odl_encoder).then(|| net(&vs / "f_prev"));
+        let difference = cfg.variant.difference_encoder();
+        let f_prev = (difference && !cfg.shared_odl_encoder).then(|| net(&vs / "f_prev"));
         let fc = nn::linear(&vs / "fc", f.out_dim(), cfg.embed, Default::default());
         let ln = nn::layer_norm(&vs / "ln", vec![cfg.embed], Default::default());
-        Odl { f, f_prev, fc, ln }
+        Odl { f, f_prev, difference, fc, ln }
     }
 
     /// `obs`, `prev_obs`: preprocessed, [B, ...] → `z`: [B, embed].
     pub fn forward(&self, obs: &Tensor, prev_obs: &Tensor) -> Tensor {
-        let f_prev = self.f_prev.as_ref().unwrap_or(&self.f);
-        let diff = self.f.forward(obs) - f_prev.forward(prev_obs);
-        diff.apply(&self.fc).apply(&self.ln)
+        let features = if self.difference {
+            let f_prev = self.f_prev.as_ref().unwrap_or(&self.f);
+            self.f.forward(obs) - f_prev.forward(prev_obs)
+        } else {
+            self.f.forward(obs)
+        };
+        features.apply(&self.fc).apply(&self.ln)
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::config::Config;
+    use crate::config::{Config, Variant};
     use tch::{Device, Kind};
 
     fn odl(obs: &ObsSpec, shared: bool) -> (nn::VarStore, Odl) {
+        odl_of(obs, shared, Variant::Full)
+    }
+
+    fn odl_of(obs: &ObsSpec, shared: bool, variant: Variant) -> (nn::VarStore, Odl) {
         let mut cfg = Config::preset("tiny").unwrap().model;
         cfg.shared_odl_encoder = shared;
+        cfg.variant = variant;
         let vs = nn::VarStore::new(Device::Cpu);
         let odl = Odl::new(vs.root(), obs, &cfg);
         (vs, odl)
@@ -98,5 +109,17 @@ mod tests {
         let a = m.forward(&o, &o);
         let b = m.forward(&o, &p);
         assert!((a - b).abs().max().double_value(&[]) > 1e-4);
+    }
+
+    #[test]
+    fn without_odl_the_previous_frame_is_ignored() {
+        let _rng = crate::torch_rng_lock();
+        let pixels = ObsSpec::Pixels { height: 32, width: 32, channels: 3 };
+        let o = Tensor::rand([2, 3, 32, 32], (Kind::Float, Device::Cpu)) - 0.5;
+        let p = Tensor::rand([2, 3, 32, 32], (Kind::Float, Device::Cpu)) - 0.5;
+        let (_vs, no_odl) = odl_of(&pixels, false, Variant::NoOdl);
+        assert!(no_odl.forward(&o, &o).equal(&no_odl.forward(&o, &p)));
+        let (_vs, full) = odl_of(&pixels, false, Variant::Full);
+        assert!(!full.forward(&o, &o).allclose(&full.forward(&o, &p), 1e-5, 1e-5, false));
     }
 }

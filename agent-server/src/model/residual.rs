@@ -7,6 +7,14 @@
 //! `logits_t = κ·onehot(a_{t-1}) + δℓ_t`, `a_t ~ Categorical(logits_t)`. `κ` sets how
 //! strongly the last action persists when the residual is zero; `a_{-1}` is the
 //! all-zero vector, so the first step's logits are the residual alone.
+//!
+//! What the transition (and the reward head) is conditioned on, `u_t`:
+//! - continuous residual: `δa_t` (the paper's `g(s_{t+1} | s_t, δa_t)`);
+//! - discrete residual: `onehot(a_t) − onehot(a_{t−1})`, the change of action. δℓ_t would
+//!   not tell the model which action was drawn; the change does, exactly as δa_t does
+//!   given a_{t−1};
+//! - `absolute`: `a_t` (one-hot for discrete);
+//! - with `transition_prev_action`, `[u_t, a_{t−1}]`.
 use tch::Tensor;
 
 /// `a_t = tanh(a_{t-1} + δa_t)`, elementwise over [B, A].
@@ -17,6 +25,36 @@ pub fn compose(prev_action: &Tensor, residual: &Tensor) -> Tensor {
 /// `κ·onehot(a_{t-1}) + δℓ_t` over [B, n]; `prev_onehot` is all zeros at episode start.
 pub fn compose_logits(prev_onehot: &Tensor, residual_logits: &Tensor, kappa: f64) -> Tensor {
     prev_onehot * kappa + residual_logits
+}
+
+/// `u_t`, the transition's action input (see the module docs).
+pub fn transition_input(
+    action: &Tensor,
+    residual: &Tensor,
+    prev_action: &Tensor,
+    discrete: bool,
+    residual_actions: bool,
+    with_prev: bool,
+) -> Tensor {
+    let u = match (discrete, residual_actions) {
+        (false, true) => residual.shallow_clone(),
+        (true, true) => action - prev_action,
+        (_, false) => action.shallow_clone(),
+    };
+    if with_prev {
+        Tensor::cat(&[&u, prev_action], -1)
+    } else {
+        u
+    }
+}
+
+/// Width of `u_t` for an action of `action_dim`.
+pub fn input_dim(action_dim: i64, with_prev: bool) -> i64 {
+    if with_prev {
+        2 * action_dim
+    } else {
+        action_dim
+    }
 }
 
 /// Maps `a ∈ [-1, 1]` affinely onto `[low, high]`, per dimension.
@@ -75,6 +113,22 @@ mod tests {
         assert_eq!(got, vec![0.0, 2.0, 0.0]);
         let start = compose_logits(&prev.zeros_like(), &res, 2.0);
         assert_eq!(start.abs().sum(Kind::Float).double_value(&[]), 0.0);
+    }
+
+    #[test]
+    fn transition_inputs_per_variant() {
+        let prev = Tensor::from_slice(&[0.0f32, 1.0, 0.0]).view([1, 3]);
+        let action = Tensor::from_slice(&[1.0f32, 0.0, 0.0]).view([1, 3]);
+        let logits = Tensor::from_slice(&[0.5f32, -0.5, 0.0]).view([1, 3]);
+        let v = |t: Tensor| Vec::<f32>::try_from(t.view([-1])).unwrap();
+        // Discrete residual: the change of action, not the logits.
+        assert_eq!(v(transition_input(&action, &logits, &prev, true, true, false)), vec![1.0, -1.0, 0.0]);
+        // Absolute: the action itself.
+        assert_eq!(v(transition_input(&action, &logits, &prev, true, false, false)), vec![1.0, 0.0, 0.0]);
+        // Continuous residual: δa; with the switch, a_{t-1} beside it.
+        let with_prev = v(transition_input(&action, &logits, &prev, false, true, true));
+        assert_eq!(with_prev, vec![0.5, -0.5, 0.0, 0.0, 1.0, 0.0]);
+        assert_eq!(input_dim(3, true), 6);
     }
 
     #[test]

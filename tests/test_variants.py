@@ -1,0 +1,67 @@
+"""Every variant of the paper, on every kind of env, through the real server."""
+import time
+
+import numpy as np
+import pytest
+import tomllib
+
+import reswm_envs
+from reswm_client import AgentClient
+
+from test_end_to_end import TANH_ATOL, run_episode
+
+ENVS = {
+    "continuous-pixels": ("dmc/cartpole-swingup", {}),
+    "continuous-vector": ("dmc/cartpole-swingup", {"obs_type": "state"}),
+    "discrete-pixels": ("atari/pong", {}),
+}
+
+
+@pytest.mark.parametrize("variant", ["full", "absolute", "no-odl", "no-reg"])
+@pytest.mark.parametrize("kind", list(ENVS))
+def test_variant_acts_and_trains(server_factory, variant, kind):
+    env_id, kwargs = ENVS[kind]
+    env = reswm_envs.make(env_id, **kwargs)
+    server = server_factory(args=["--variant", variant])
+    with AgentClient(server.address) as c:
+        agent = c.open_session(env.observation_space, env.action_space)
+        records, _ = run_episode(agent, env, seed=0, max_steps=80)
+        deadline = time.monotonic() + 60
+        while c.status().gradient_steps < 3 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        status = c.status()
+        assert status.variant == variant
+        assert status.gradient_steps >= 3, status.trainer_message
+        assert all(np.isfinite(v) for v in status.losses.values()), dict(status.losses)
+        assert {"wm/total", "actor/loss", "critic/loss"} <= set(status.losses)
+
+    prev = np.zeros_like(records[0][0].action)
+    for rec, env_action in records:
+        assert env.action_space.contains(env_action)
+        if kind == "discrete-pixels":
+            onehot = np.eye(env.action_space.n, dtype=np.float32)[env_action]
+            np.testing.assert_array_equal(rec.action, onehot)
+            if variant == "absolute":
+                np.testing.assert_array_equal(rec.residual, onehot - prev)
+        else:
+            if variant == "absolute":
+                # The policy's output is a_t itself; the reply's residual is just the change.
+                np.testing.assert_allclose(rec.action, prev + rec.residual, atol=TANH_ATOL)
+            else:
+                np.testing.assert_allclose(rec.action, np.tanh(prev + rec.residual), atol=TANH_ATOL)
+        prev = rec.action
+
+
+def test_discrete_eval_follows_the_residual_logits_rule(server_factory):
+    """Deterministic discrete acting: a_t = argmax(κ·onehot(a_{t-1}) + δℓ_t)."""
+    env = reswm_envs.make("atari/pong")
+    server = server_factory(args=["--set", "model.discrete_kappa=3.0"])
+    with AgentClient(server.address) as c:
+        kappa = tomllib.loads(c.status().config_toml)["model"]["discrete_kappa"]
+        agent = c.open_session(env.observation_space, env.action_space, eval=True)
+        records, _ = run_episode(agent, env, seed=0, max_steps=60)
+    assert kappa == 3.0
+    prev = np.zeros(env.action_space.n, np.float32)
+    for rec, env_action in records:
+        assert int(np.argmax(kappa * prev + rec.residual)) == env_action
+        prev = rec.action
