@@ -65,3 +65,24 @@ def test_discrete_eval_follows_the_residual_logits_rule(server_factory):
     for rec, env_action in records:
         assert int(np.argmax(kappa * prev + rec.residual)) == env_action
         prev = rec.action
+
+
+@pytest.mark.parametrize("switch", ["model.transition_prev_action=true", "model.shared_odl_encoder=true"])
+def test_model_switches_act_and_train(server_factory, switch):
+    env = reswm_envs.make("dmc/cartpole-swingup", obs_type="state")
+    server = server_factory(args=["--set", switch])
+    with AgentClient(server.address) as c:
+        agent = c.open_session(env.observation_space, env.action_space)
+        records, _ = run_episode(agent, env, seed=0, max_steps=80)
+        deadline = time.monotonic() + 60
+        while c.status().gradient_steps < 3 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        status = c.status()
+        key, value = switch.split("=")
+        section, name = key.split(".")
+        assert tomllib.loads(status.config_toml)[section][name] is True
+        assert status.gradient_steps >= 3 and all(np.isfinite(v) for v in status.losses.values())
+    prev = np.zeros(1, np.float32)
+    for rec, _ in records:
+        np.testing.assert_allclose(rec.action, np.tanh(prev + rec.residual), atol=TANH_ATOL)
+        prev = rec.action

@@ -316,6 +316,27 @@ pub(crate) mod tests {
     }
 
     #[test]
+    fn transition_can_see_the_previous_action_too() {
+        let _rng = crate::torch_rng_lock();
+        tch::manual_seed(0);
+        let spec = vector_spec();
+        let mut cfg = tiny();
+        cfg.model.transition_prev_action = true;
+        let mut learner = Learner::new(&cfg, &spec, None);
+        assert_eq!(learner.model.input_dim, 4);
+        // The synthetic episodes store u_t = δa_t (width 2); widen them to [δa_t, a_{t-1}].
+        let narrow = synthetic_batch(&spec, 4, 4, 8);
+        let widen = |u: &Tensor, prev: &Tensor| Tensor::cat(&[u, prev], -1);
+        let batch = Batch {
+            prev_input: widen(&narrow.prev_input, &narrow.prev_action),
+            input: widen(&narrow.input, &narrow.prev_action),
+            ..narrow
+        };
+        let terms = learner.train_step(&batch).unwrap();
+        assert!(terms.values().all(|v| v.is_finite()), "{terms:?}");
+    }
+
+    #[test]
     fn train_step_runs_for_discrete_pixels() {
         let _rng = crate::torch_rng_lock();
         tch::manual_seed(0);
