@@ -1,7 +1,7 @@
 //! Seconds per full training step (world model + actor + critic) at each preset,
 //! on pixels (64x64x3) and on vectors (dm-control cartpole's 5 floats).
 //!
-//!   cargo run --release --bin bench-train -- [--presets tiny,cpu] [--steps 5] [--threads 2]
+//!   cargo run --release --bin bench-train -- [--presets "tiny cpu cpu,dmc-proprio"] [--steps 5] [--threads 2]
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -37,14 +37,14 @@ fn episode(spec: &EnvSpec, len: usize, rng: &mut Rng) -> Episode {
 }
 
 fn main() -> anyhow::Result<()> {
-    let presets = arg("--presets", "tiny,cpu");
+    let presets = arg("--presets", "tiny cpu");
     let steps: usize = arg("--steps", "5").parse()?;
     let threads: i32 = arg("--threads", "2").parse()?;
     tch::set_num_threads(threads);
     println!("| preset | obs | batch x len | horizon | s / step | grad steps / s |");
     println!("|---|---|---|---|---|---|");
-    for preset in presets.split(',') {
-        let cfg = Config::preset(preset)?;
+    for preset in presets.split_whitespace() {
+        let cfg = Config::load(preset, None, &[])?;
         for (label, obs) in [
             ("pixels 64x64x3", ObsSpec::Pixels { height: 64, width: 64, channels: 3 }),
             ("vector 5", ObsSpec::Vector { dim: 5 }),
