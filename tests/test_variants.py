@@ -36,6 +36,7 @@ def test_variant_acts_and_trains(server_factory, variant, kind):
         assert {"wm/total", "actor/loss", "critic/loss"} <= set(status.losses)
 
     prev = np.zeros_like(records[0][0].action)
+    composed = []
     for rec, env_action in records:
         assert env.action_space.contains(env_action)
         if kind == "discrete-pixels":
@@ -45,11 +46,14 @@ def test_variant_acts_and_trains(server_factory, variant, kind):
                 np.testing.assert_array_equal(rec.residual, onehot - prev)
         else:
             if variant == "absolute":
-                # The policy's output is a_t itself; the reply's residual is just the change.
-                np.testing.assert_allclose(rec.action, prev + rec.residual, atol=TANH_ATOL)
+                # The reply's residual is the change a_t − a_{t−1}; a_t is not composed from it.
+                np.testing.assert_allclose(rec.residual, rec.action - prev, atol=TANH_ATOL)
+                composed.append(np.allclose(rec.action, np.tanh(prev + rec.residual), atol=1e-3))
             else:
                 np.testing.assert_allclose(rec.action, np.tanh(prev + rec.residual), atol=TANH_ATOL)
         prev = rec.action
+    if variant == "absolute" and kind.startswith("continuous"):
+        assert not all(composed), "absolute actions look residual-composed"
 
 
 def test_discrete_eval_follows_the_residual_logits_rule(server_factory):

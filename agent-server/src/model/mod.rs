@@ -291,6 +291,27 @@ mod tests {
     }
 
     #[test]
+    fn absolute_acts_with_the_policy_output_itself() {
+        let _rng = crate::torch_rng_lock();
+        let spec = EnvSpec {
+            obs: ObsSpec::Vector { dim: 5 },
+            action: ActionSpace::Box { low: vec![-1.0; 2], high: vec![1.0; 2] },
+        };
+        let mut cfg = Config::preset("tiny").unwrap().model;
+        cfg.variant = crate::config::Variant::Absolute;
+        let (_vs, m) = build(&cfg, &spec, Device::Cpu);
+        let x = inputs(&m, 3);
+        let out = act(&m, &x, true);
+        // Deterministic: a_t = tanh(mean of π(·|s_t, a_{t-1})), with no composition.
+        let dist = m.actor.dist(&out.state.feat(), &x.prev_action);
+        let actor::PolicyDist::Gaussian { mean, .. } = dist else { panic!("continuous") };
+        assert!(out.action.allclose(&mean.tanh(), 1e-6, 1e-6, false));
+        assert!(!out.action.allclose(&residual::compose(&x.prev_action, &mean), 1e-3, 1e-3, false));
+        // The transition sees a_t itself.
+        assert!(out.input.equal(&out.action));
+    }
+
+    #[test]
     fn discrete_act_is_one_hot() {
         let _rng = crate::torch_rng_lock();
         let spec = EnvSpec {
