@@ -1,0 +1,257 @@
+"""Experiments: train and evaluate agents over envs × variants × seeds, one run folder each.
+
+    python -m reswm_client.experiment --name cmp --env dmc/cartpole-swingup --env-arg obs_type=state \\
+        --variants full,absolute --seeds 0,1,2 --preset cpu,dmc-proprio --steps 16000 --eval-every 2000
+
+Every run starts and stops its own server. Training env steps wait (client-side, at
+episode ends) while the trainer is behind its train ratio, so the ratio in the config is
+the ratio the run holds; the server itself never makes an Act wait for training.
+
+A run folder, ``<root>/<name>/<env>/<variant>/seed<k>/``, holds run.json (what was asked),
+config.toml (the server's resolved config), metrics.jsonl (train episodes; per
+evaluation: every episode's return, length and control metrics, and the first episode's
+action trace), ckpt/, server.log, and summary.json, written last. A sweep run again skips
+every run that has its summary.json and starts the others afresh (replay is not
+checkpointed, so a half-done run cannot continue exactly).
+
+Determinism: env seeds, the server's seed and replay sampling follow ``--seeds``; the
+acting and training threads run side by side, so which weights choose an action depends
+on timing, and two runs of one seed agree in distribution, not bit for bit.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import shutil
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from reswm_client.__main__ import _env_kwargs
+from reswm_client.client import AgentClient
+from reswm_client.metrics import control_metrics
+from reswm_client.runner import make_env
+from reswm_client.server import LocalServer
+
+VARIANTS = ("full", "absolute", "no-odl", "no-reg")
+
+
+@dataclass
+class RunSpec:
+    env: str
+    env_args: dict
+    variant: str
+    seed: int
+    preset: str
+    steps: int
+    eval_every: int
+    eval_episodes: int
+    random_episodes: int = 5
+    overrides: list[str] = field(default_factory=list)
+
+    def folder(self, root: pathlib.Path, name: str) -> pathlib.Path:
+        slug = self.env.replace("/", "-") + "".join(f"-{k}={v}" for k, v in sorted(self.env_args.items()))
+        return root / name / slug / self.variant / f"seed{self.seed}"
+
+
+def play(env, act, seed: int, after_step=None) -> float:
+    """One episode with ``act(obs) -> action``; ``after_step`` sees what each step returned."""
+    obs, _ = env.reset(seed=seed)
+    ret, done = 0.0, False
+    while not done:
+        obs, r, term, trunc, _ = env.step(act(obs))
+        if after_step is not None:
+            after_step(obs, r, term, trunc)
+        ret += r
+        done = term or trunc
+    return ret
+
+
+def random_returns(env, episodes: int, seed: int) -> list[float]:
+    """Returns of the uniform random policy: the floor a learning curve must rise above."""
+    env.action_space.seed(seed)
+    return [play(env, lambda _: env.action_space.sample(), seed + 1000 + i) for i in range(episodes)]
+
+
+def evaluate(client: AgentClient, env, episodes: int, seed: int) -> list[dict]:
+    """Deterministic episodes in an eval session (nothing stored); one record each.
+    Control metrics are computed on a_t in the policy's space (one-hot for discrete)."""
+    agent = client.open_session(env.observation_space, env.action_space, eval=True)
+    records = []
+    for i in range(episodes):
+        policy_actions = []
+
+        def act(obs):
+            action = agent.act(obs)
+            policy_actions.append(agent.last.action)
+            return action
+
+        ret = play(env, act, seed + i, agent.observe)
+        a = np.array(policy_actions)
+        records.append({"return": ret, "length": len(a), **control_metrics(a), "actions": a})
+    agent.close()
+    return records
+
+
+def wait_for_trainer(client: AgentClient, slack: float = 0.9, timeout: float = 600.0) -> float:
+    """Blocks while the trainer is behind the configured ratio; returns seconds waited."""
+    start = time.monotonic()
+    while time.monotonic() - start < timeout:
+        s = client.status()
+        held_target = s.target_train_ratio * (1 - s.prefill_steps / max(s.steps_ingested, 1))
+        behind = s.steps_ingested > s.prefill_steps and s.gradient_steps > 0 and s.train_ratio < slack * held_target
+        if not behind:
+            break
+        time.sleep(0.05)
+    return time.monotonic() - start
+
+
+def run_one(spec: RunSpec, folder: pathlib.Path, progress=print) -> dict:
+    """Trains and evaluates one agent; writes its folder; returns its summary."""
+    if folder.exists():
+        shutil.rmtree(folder)
+    folder.mkdir(parents=True)
+    (folder / "run.json").write_text(json.dumps(asdict(spec), indent=2))
+    env = make_env(spec.env, **spec.env_args)
+    eval_env = make_env(spec.env, **spec.env_args)
+    repeat = getattr(env, "action_repeat", 1)
+    metrics = open(folder / "metrics.jsonl", "w")
+
+    def log(record: dict) -> None:
+        metrics.write(json.dumps(record) + "\n")
+        metrics.flush()
+
+    rand = random_returns(eval_env, spec.random_episodes, spec.seed)
+    log({"type": "random", "returns": rand, "mean": float(np.mean(rand))})
+    args = ["--seed", str(spec.seed), "--variant", spec.variant, "--checkpoint-dir", str(folder / "ckpt")]
+    for s in spec.overrides:
+        args += ["--set", s]
+    evals = []
+    with LocalServer(preset=spec.preset, args=tuple(args), log_path=folder / "server.log") as server, \
+            AgentClient(server.address) as client:
+        (folder / "config.toml").write_text(client.status().config_toml)
+        start = time.monotonic()
+        waited = 0.0
+        agent = client.open_session(env.observation_space, env.action_space)
+        obs, _ = env.reset(seed=spec.seed)
+        ret, steps, next_eval = 0.0, 0, 0
+        while True:
+            if steps >= next_eval:
+                episodes = evaluate(client, eval_env, spec.eval_episodes, seed=10_000 + steps)
+                s = client.status()
+                elapsed = time.monotonic() - start
+                row = {
+                    "type": "eval",
+                    "agent_steps": steps,
+                    "env_steps": steps * repeat,
+                    "wall_s": round(elapsed, 1),
+                    "gradient_steps": s.gradient_steps,
+                    "model_version": s.model_version,
+                    "train_ratio": s.train_ratio,
+                    "waited_s": round(waited, 1),
+                    "losses": dict(s.losses),
+                    "episodes": [{k: v for k, v in e.items() if k != "actions"} for e in episodes],
+                    "trace": episodes[0]["actions"].tolist(),
+                }
+                for key in ("return", "length", "mean_abs_change", "smoothness", "energy"):
+                    row[f"{key}_mean"] = float(np.mean([e[key] for e in episodes]))
+                row["return_std"] = float(np.std([e["return"] for e in episodes]))
+                log(row)
+                evals.append(row)
+                rate = s.gradient_steps / elapsed if elapsed > 0 else 0.0
+                left = elapsed / steps * (spec.steps - steps) if steps else float("nan")
+                progress(f"{spec.variant:>8} seed {spec.seed} | step {steps:>7}/{spec.steps} | eval "
+                         f"{row['return_mean']:7.1f} ± {row['return_std']:5.1f} | {rate:5.2f} grad/s | "
+                         f"{elapsed / 60:5.1f} min, ~{left / 60:5.1f} min left")
+                next_eval += spec.eval_every
+                if steps >= spec.steps:
+                    break
+            action = agent.act(obs)
+            obs, r, term, trunc, _ = env.step(action)
+            agent.observe(obs, r, term, trunc)
+            ret += r
+            steps += 1
+            if term or trunc:
+                log({"type": "train", "agent_steps": steps, "return": ret, "wall_s": round(time.monotonic() - start, 1)})
+                ret = 0.0
+                obs, _ = env.reset()
+                waited += wait_for_trainer(client)
+        agent.close()
+        final = client.status()
+        seconds = time.monotonic() - start
+    metrics.close()
+    last = evals[-1]
+    summary = {
+        **asdict(spec),
+        "env_steps": spec.steps * repeat,
+        "wall_s": round(seconds, 1),
+        "gradient_steps": final.gradient_steps,
+        "gradient_steps_per_s": final.gradient_steps / seconds,
+        "random_mean": float(np.mean(rand)),
+        "final": {k: last[k] for k in last if k.endswith("_mean") or k == "return_std"},
+    }
+    # Written last: its presence is what marks the run as done.
+    (folder / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m reswm_client.experiment", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--name", required=True, help="experiment name: the folder under --root")
+    p.add_argument("--root", default="runs")
+    p.add_argument("--env", action="append", required=True, help="repeatable")
+    p.add_argument("--env-arg", action="append", default=[], metavar="KEY=VALUE", help="for every env")
+    p.add_argument("--variants", default="full", help=f"comma-separated, of {', '.join(VARIANTS)}")
+    p.add_argument("--seeds", default="0", help="comma-separated")
+    p.add_argument("--preset", default="cpu")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="server config override")
+    p.add_argument("--steps", type=int, default=16000, help="agent steps of training per run")
+    p.add_argument("--eval-every", type=int, default=2000)
+    p.add_argument("--eval-episodes", type=int, default=3)
+    p.add_argument("--random-episodes", type=int, default=5)
+    p.add_argument("--parallel", type=int, default=1, help="runs side by side (each has its own server)")
+    args = p.parse_args(argv)
+
+    variants = [v.strip() for v in args.variants.split(",")]
+    bad = [v for v in variants if v not in VARIANTS]
+    if bad:
+        p.error(f"unknown variants {bad}; expected some of {VARIANTS}")
+    env_args = _env_kwargs(args.env_arg)
+    specs = [
+        RunSpec(env, env_args, v, int(seed), args.preset, args.steps, args.eval_every, args.eval_episodes,
+                args.random_episodes, args.set)
+        for env in args.env for v in variants for seed in args.seeds.split(",")
+    ]
+    root = pathlib.Path(args.root)
+    todo = [s for s in specs if not (s.folder(root, args.name) / "summary.json").exists()]
+    print(f"{len(specs)} runs, {len(specs) - len(todo)} already done, {len(todo)} to go", flush=True)
+    if args.parallel <= 1:
+        for spec in todo:
+            run_one(spec, spec.folder(root, args.name), progress=lambda line: print(line, flush=True))
+        return 0
+    # Side by side: one child process per run, at most --parallel at a time.
+    pending, running, failed = list(todo), [], 0
+    while pending or running:
+        while pending and len(running) < args.parallel:
+            spec = pending.pop(0)
+            cmd = [sys.executable, "-m", "reswm_client.experiment", "--name", args.name, "--root", str(root),
+                   "--env", spec.env, "--variants", spec.variant, "--seeds", str(spec.seed),
+                   "--preset", spec.preset, "--steps", str(spec.steps), "--eval-every", str(spec.eval_every),
+                   "--eval-episodes", str(spec.eval_episodes), "--random-episodes", str(spec.random_episodes)]
+            cmd += [a for kv in args.env_arg for a in ("--env-arg", kv)]
+            cmd += [a for kv in args.set for a in ("--set", kv)]
+            running.append(subprocess.Popen(cmd))
+        time.sleep(1)
+        for proc in [r for r in running if r.poll() is not None]:
+            running.remove(proc)
+            failed += proc.returncode != 0
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

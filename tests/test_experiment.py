@@ -1,0 +1,48 @@
+"""Experiment sweeps end to end: run folders, resume, and the report drawn from them."""
+import json
+import tomllib
+
+from reswm_client import experiment, plots
+
+
+def sweep_args(root):
+    return ["--name", "t", "--root", str(root), "--env", "dmc/cartpole-swingup",
+            "--env-arg", "obs_type=state", "--env-arg", "action_repeat=8",  # 125-step episodes
+            "--variants", "full,absolute", "--seeds", "0", "--preset", "tiny",
+            "--steps", "250", "--eval-every", "125", "--eval-episodes", "1", "--random-episodes", "1"]
+
+
+def test_sweep_writes_run_folders_resumes_and_reports(tmp_path, capsys):
+    assert experiment.main(sweep_args(tmp_path)) == 0
+    summaries = sorted(tmp_path.rglob("summary.json"))
+    assert [p.parent.parent.name for p in summaries] == ["absolute", "full"]
+    for path in summaries:
+        folder = path.parent
+        variant = folder.parent.name
+        assert tomllib.loads((folder / "config.toml").read_text())["model"]["variant"] == variant
+        rows = [json.loads(line) for line in (folder / "metrics.jsonl").read_text().splitlines()]
+        evals = [r for r in rows if r["type"] == "eval"]
+        assert [e["agent_steps"] for e in evals] == [0, 125, 250]
+        for e in evals:
+            (ep,) = e["episodes"]
+            assert ep["length"] == 125 == len(e["trace"])
+            assert ep["smoothness"] >= 0 and ep["energy"] >= 0 and ep["mean_abs_change"] >= 0
+        assert evals[-1]["gradient_steps"] > 0
+        assert (folder / "ckpt" / "latest").exists()
+
+    # A second call repeats nothing; a run without its summary is done again, alone.
+    stamps = {p: p.stat().st_mtime_ns for p in summaries}
+    capsys.readouterr()
+    assert experiment.main(sweep_args(tmp_path)) == 0
+    assert "2 already done, 0 to go" in capsys.readouterr().out
+    assert all(p.stat().st_mtime_ns == t for p, t in stamps.items())
+    summaries[0].unlink()
+    assert experiment.main(sweep_args(tmp_path)) == 0
+    assert summaries[0].exists() and summaries[1].stat().st_mtime_ns == stamps[summaries[1]]
+
+    assert plots.main([str(tmp_path / "t")]) == 0
+    report = tmp_path / "t" / "report"
+    pngs = sorted(p.name for p in report.glob("*.png"))
+    assert len(pngs) == 2 and all(p.stat().st_size > 1000 for p in report.glob("*.png"))
+    table = (report / "table.md").read_text()
+    assert "V1 absolute" in table and "V4 full (ResWM)" in table and "random policy" in table
