@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The learning benchmark: ResWM (variant full) on dm-control cartpole-swingup from
 # proprioceptive state, evaluated every 2000 agent steps; writes a run folder and
-# prints the learning curve as a table. ~45 min on a 2-core CPU.
+# prints a progress line per evaluation. ~45 min on a 2-core CPU.
 #
 #   docker-less-scripts/learn.sh [--steps N] [extra reswm_client.experiment args...]
 set -euo pipefail

@@ -1,6 +1,5 @@
 """Checkpoints over RPC and across restarts, against the real server."""
 import pathlib
-import time
 
 import grpc
 import numpy as np
@@ -9,16 +8,14 @@ import pytest
 import reswm_envs
 from reswm_client import AgentClient
 
-from test_end_to_end import run_episode
+from helpers import run_episode, wait_for_gradient_steps
 
 
 def train_a_little(client, steps=200, min_gradient_steps=10):
     env = reswm_envs.make("dmc/cartpole-swingup", obs_type="state")
     agent = client.open_session(env.observation_space, env.action_space)
     run_episode(agent, env, seed=0, max_steps=steps)
-    deadline = time.monotonic() + 30
-    while client.status().gradient_steps < min_gradient_steps and time.monotonic() < deadline:
-        time.sleep(0.1)
+    wait_for_gradient_steps(client, min_gradient_steps, timeout=30)
     return env
 
 

@@ -11,33 +11,7 @@ import reswm_envs
 from reswm_client import AgentClient
 from reswm_client._proto import agent_pb2 as pb
 
-TANH_ATOL = 2e-6
-
-
-def run_episode(agent, env, seed, max_steps=None):
-    """One episode; returns per-step (server action record, env action) and the return."""
-    records, ret = [], 0.0
-    obs, _ = env.reset(seed=seed)
-    while True:
-        action = agent.act(obs)
-        records.append((agent.last, action))
-        obs, reward, terminated, truncated, _ = env.step(action)
-        ret += reward
-        if max_steps is not None and len(records) >= max_steps:
-            truncated = True
-        agent.observe(obs, reward, terminated, truncated)
-        if terminated or truncated:
-            return records, ret
-
-
-def assert_residual_chain(records):
-    """a_t == tanh(a_{t-1} + δa_t) at every step, with a_{-1} = 0."""
-    prev = np.zeros_like(records[0][0].action)
-    for t, (rec, _) in enumerate(records):
-        np.testing.assert_allclose(rec.action, np.tanh(prev + rec.residual), rtol=0, atol=TANH_ATOL,
-                                   err_msg=f"step {t}")
-        prev = rec.action
-
+from helpers import assert_residual_chain, run_episode, wait_for_gradient_steps
 
 def test_full_dmc_episode_from_pixels(client):
     env = reswm_envs.make("dmc/cartpole-swingup")  # default action repeat 2
@@ -60,10 +34,7 @@ def test_full_dmc_episode_from_pixels(client):
     assert status.replay_steps == len(records)
     assert list(status.spec.observation.shape) == [64, 64, 3]
     # The stored episode is past the tiny preset's prefill: the trainer takes gradient steps.
-    deadline = time.monotonic() + 30
-    while client.status().gradient_steps == 0 and time.monotonic() < deadline:
-        time.sleep(0.1)
-    status = client.status()
+    status = wait_for_gradient_steps(client, 1, timeout=30)
     assert status.trainer_state == pb.TRAINING and status.gradient_steps > 0
     assert np.isfinite(status.losses["wm/total"])
 
@@ -186,10 +157,7 @@ def test_sigterm_stops_the_server_and_joins_the_trainer(server):
         env = reswm_envs.make("dmc/cartpole-swingup", obs_type="state")
         agent = c.open_session(env.observation_space, env.action_space)
         run_episode(agent, env, seed=0, max_steps=200)
-        deadline = time.monotonic() + 30
-        while c.status().gradient_steps == 0 and time.monotonic() < deadline:
-            time.sleep(0.1)
-        assert c.status().trainer_state == pb.TRAINING
+        assert wait_for_gradient_steps(c, 1, timeout=30).trainer_state == pb.TRAINING
     start = time.monotonic()
     server.proc.send_signal(signal.SIGTERM)
     rc = server.proc.wait(10)

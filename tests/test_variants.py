@@ -1,6 +1,4 @@
 """Every variant of the paper, on every kind of env, through the real server."""
-import time
-
 import numpy as np
 import pytest
 import tomllib
@@ -8,7 +6,7 @@ import tomllib
 import reswm_envs
 from reswm_client import AgentClient
 
-from test_end_to_end import TANH_ATOL, run_episode
+from helpers import TANH_ATOL, run_episode, wait_for_gradient_steps
 
 ENVS = {
     "continuous-pixels": ("dmc/cartpole-swingup", {}),
@@ -26,10 +24,7 @@ def test_variant_acts_and_trains(server_factory, variant, kind):
     with AgentClient(server.address) as c:
         agent = c.open_session(env.observation_space, env.action_space)
         records, _ = run_episode(agent, env, seed=0, max_steps=80)
-        deadline = time.monotonic() + 60
-        while c.status().gradient_steps < 3 and time.monotonic() < deadline:
-            time.sleep(0.05)
-        status = c.status()
+        status = wait_for_gradient_steps(c, 3)
         assert status.variant == variant
         assert status.gradient_steps >= 3, status.trainer_message
         assert all(np.isfinite(v) for v in status.losses.values()), dict(status.losses)
@@ -78,10 +73,7 @@ def test_model_switches_act_and_train(server_factory, switch):
     with AgentClient(server.address) as c:
         agent = c.open_session(env.observation_space, env.action_space)
         records, _ = run_episode(agent, env, seed=0, max_steps=80)
-        deadline = time.monotonic() + 60
-        while c.status().gradient_steps < 3 and time.monotonic() < deadline:
-            time.sleep(0.05)
-        status = c.status()
+        status = wait_for_gradient_steps(c, 3)
         key, value = switch.split("=")
         section, name = key.split(".")
         assert tomllib.loads(status.config_toml)[section][name] is True

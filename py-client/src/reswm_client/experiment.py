@@ -225,7 +225,8 @@ def main(argv: list[str] | None = None) -> int:
     specs = [
         RunSpec(env, env_args, v, int(seed), args.preset, args.steps, args.eval_every, args.eval_episodes,
                 args.random_episodes, args.set)
-        for env in args.env for v in variants for seed in args.seeds.split(",")
+        # Seed-major: a sweep stopped part-way has every variant for its first seeds.
+        for env in args.env for seed in args.seeds.split(",") for v in variants
     ]
     root = pathlib.Path(args.root)
     todo = [s for s in specs if not (s.folder(root, args.name) / "summary.json").exists()]

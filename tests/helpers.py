@@ -1,0 +1,39 @@
+"""Shared by the end-to-end tests: play episodes against the server, check what comes back."""
+import time
+
+import numpy as np
+
+TANH_ATOL = 2e-6
+
+
+def run_episode(agent, env, seed, max_steps=None):
+    """One episode; returns per-step (server action record, env action) and the return."""
+    records, ret = [], 0.0
+    obs, _ = env.reset(seed=seed)
+    while True:
+        action = agent.act(obs)
+        records.append((agent.last, action))
+        obs, reward, terminated, truncated, _ = env.step(action)
+        ret += reward
+        if max_steps is not None and len(records) >= max_steps:
+            truncated = True
+        agent.observe(obs, reward, terminated, truncated)
+        if terminated or truncated:
+            return records, ret
+
+
+def assert_residual_chain(records):
+    """a_t == tanh(a_{t-1} + δa_t) at every step, with a_{-1} = 0."""
+    prev = np.zeros_like(records[0][0].action)
+    for t, (rec, _) in enumerate(records):
+        np.testing.assert_allclose(rec.action, np.tanh(prev + rec.residual), rtol=0, atol=TANH_ATOL,
+                                   err_msg=f"step {t}")
+        prev = rec.action
+
+
+def wait_for_gradient_steps(client, n, timeout=60.0):
+    """Polls status until the trainer has taken ``n`` gradient steps (or time runs out)."""
+    deadline = time.monotonic() + timeout
+    while client.status().gradient_steps < n and time.monotonic() < deadline:
+        time.sleep(0.05)
+    return client.status()
