@@ -2,24 +2,10 @@
 from __future__ import annotations
 
 import argparse
-import ast
 import sys
 
 from reswm_client.client import AgentClient
-from reswm_client.runner import make_env, run
-
-
-def _env_kwargs(pairs: list[str]) -> dict:
-    out = {}
-    for pair in pairs:
-        key, sep, value = pair.partition("=")
-        if not sep:
-            raise SystemExit(f"--env-arg expects key=value, got {pair!r}")
-        try:
-            out[key] = ast.literal_eval(value)
-        except (ValueError, SyntaxError):
-            out[key] = value
-    return out
+from reswm_client.runner import env_kwargs, make_env, run
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -48,7 +34,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "status":
             print(client.status())
             return 0
-        env = make_env(args.env, **_env_kwargs(args.env_arg))
+        env = make_env(args.env, **env_kwargs(args.env_arg))
         summary = run(env, client, args.steps, seed=args.seed, eval=args.eval, progress=not args.no_progress)
         env.close()
         status = client.status()

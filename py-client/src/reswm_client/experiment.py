@@ -31,10 +31,9 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from reswm_client.__main__ import _env_kwargs
 from reswm_client.client import AgentClient
 from reswm_client.metrics import control_metrics
-from reswm_client.runner import make_env
+from reswm_client.runner import env_kwargs, make_env
 from reswm_client.server import LocalServer
 
 VARIANTS = ("full", "absolute", "no-odl", "no-reg")
@@ -221,7 +220,7 @@ def main(argv: list[str] | None = None) -> int:
     bad = [v for v in variants if v not in VARIANTS]
     if bad:
         p.error(f"unknown variants {bad}; expected some of {VARIANTS}")
-    env_args = _env_kwargs(args.env_arg)
+    env_args = env_kwargs(args.env_arg)
     specs = [
         RunSpec(env, env_args, v, int(seed), args.preset, args.steps, args.eval_every, args.eval_episodes,
                 args.random_episodes, args.set)

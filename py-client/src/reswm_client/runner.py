@@ -1,6 +1,7 @@
 """Drives a gymnasium env against the agent server, with a progress bar."""
 from __future__ import annotations
 
+import ast
 import time
 from dataclasses import dataclass, field
 
@@ -17,6 +18,20 @@ def make_env(env_id: str, **kwargs) -> gym.Env:
 
         return reswm_envs.make(env_id, **kwargs)
     return gym.make(env_id, **kwargs)
+
+
+def env_kwargs(pairs: list[str]) -> dict:
+    """`key=value` strings as keyword arguments, values parsed as Python literals where they parse."""
+    out = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep:
+            raise SystemExit(f"--env-arg expects key=value, got {pair!r}")
+        try:
+            out[key] = ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            out[key] = value
+    return out
 
 
 @dataclass
