@@ -43,6 +43,7 @@ fn main() -> anyhow::Result<()> {
     tch::set_num_threads(threads);
     println!("| preset | obs | batch x len | horizon | s / step | grad steps / s |");
     println!("|---|---|---|---|---|---|");
+    let mut breakdown = Vec::new();
     for preset in presets.split_whitespace() {
         let cfg = Config::load(preset, None, &[])?;
         for (label, obs) in [
@@ -58,11 +59,27 @@ fn main() -> anyhow::Result<()> {
             let mut learner = Learner::new(&cfg, &spec, None);
             learner.train_step(&batch)?; // warm-up
             let start = Instant::now();
+            let mut phases: std::collections::BTreeMap<String, f64> = Default::default();
             for _ in 0..steps {
-                learner.train_step(&batch)?;
+                for (k, v) in learner.train_step(&batch)? {
+                    if let Some(phase) = k.strip_prefix("time/") {
+                        *phases.entry(phase.to_string()).or_default() += v / steps as f64;
+                    }
+                }
             }
             let per = start.elapsed().as_secs_f64() / steps as f64;
             println!("| {preset} | {label} | {b} x {l} | {} | {per:.3} | {:.2} |", cfg.train.horizon, 1.0 / per);
+            breakdown.push((format!("{preset} {label}"), phases));
+        }
+    }
+    // Where a step's time goes, per phase (seconds, mean over the timed steps).
+    if let Some((_, first)) = breakdown.first() {
+        let names: Vec<&String> = first.keys().collect();
+        println!("\n| preset, obs | {} |", names.iter().map(|n| n.as_str()).collect::<Vec<_>>().join(" | "));
+        println!("|---|{}", "---:|".repeat(names.len()));
+        for (label, phases) in &breakdown {
+            let cells: Vec<String> = names.iter().map(|n| format!("{:.3}", phases[*n])).collect();
+            println!("| {label} | {} |", cells.join(" | "));
         }
     }
     Ok(())

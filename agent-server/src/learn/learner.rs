@@ -66,21 +66,29 @@ impl Learner {
 
     /// World model, then actor and critic on rollouts imagined from the batch's
     /// posterior states, each with its own optimiser; then the slow critic moves.
+    /// Besides the loss terms, `time/*` says where the step's seconds went.
     pub fn train_step(&mut self, batch: &Batch) -> Result<BTreeMap<String, f64>> {
         let t = &self.cfg.train;
+        let mut clock = Clock::start();
         let (wm_loss, roll, mut terms) = losses::world_model_loss(&self.model, batch, t);
         ensure_finite(&terms, "world-model")?;
+        clock.lap(&mut terms, "time/wm_forward");
         terms.insert("wm/grad_norm".into(), self.opt_model.minimize(&wm_loss));
+        clock.lap(&mut terms, "time/wm_backward");
 
         // Every posterior state of the window starts a rollout, with its a_{t-1}.
         let start = roll.post.detach().flatten_batch();
         let imag = imagine(&self.model, &start, &batch.prev_action.flatten(0, 1), t.horizon);
+        clock.lap(&mut terms, "time/imagine");
         let b = losses::behavior_losses(&self.model, &imag, self.cfg.model.variant, t, &mut self.norm);
         terms.extend(b.terms);
         ensure_finite(&terms, "behaviour")?;
+        clock.lap(&mut terms, "time/behavior_losses");
         terms.insert("actor/grad_norm".into(), self.opt_actor.minimize(&b.actor));
+        clock.lap(&mut terms, "time/actor_backward");
         terms.insert("critic/grad_norm".into(), self.opt_critic.minimize(&b.critic));
         model::update_target(&self.vs, t.critic_ema);
+        clock.lap(&mut terms, "time/critic_backward");
         Ok(terms)
     }
 
@@ -155,6 +163,22 @@ impl Learner {
         learner.norm.range = meta.counters.return_range;
         learner.norm.initialised = meta.counters.return_norm_initialised;
         Ok((learner, meta.counters))
+    }
+}
+
+/// Seconds between laps, recorded under a name. (libtorch on CPU runs each op to
+/// completion, so wall-clock laps measure the phase itself.)
+struct Clock(std::time::Instant);
+
+impl Clock {
+    fn start() -> Self {
+        Clock(std::time::Instant::now())
+    }
+
+    fn lap(&mut self, terms: &mut BTreeMap<String, f64>, name: &str) {
+        let now = std::time::Instant::now();
+        terms.insert(name.into(), (now - self.0).as_secs_f64());
+        self.0 = now;
     }
 }
 
@@ -401,10 +425,15 @@ pub(crate) mod tests {
         };
         assert_eq!(act(&learner), act(&loaded));
         // Optimiser moments came back too: the next step is the same step.
+        let losses = |mut terms: BTreeMap<String, f64>| {
+            terms.retain(|k, _| !k.starts_with("time/"));
+            terms
+        };
         tch::manual_seed(7);
-        let a = learner.train_step(&batch).unwrap();
+        let a = losses(learner.train_step(&batch).unwrap());
         tch::manual_seed(7);
-        let b = loaded.train_step(&batch).unwrap();
+        let b = losses(loaded.train_step(&batch).unwrap());
+        assert!(a.len() > 10);
         assert_eq!(a, b);
 
         // Another model's checkpoint is refused with the difference named.
