@@ -5,6 +5,8 @@ set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
 bash docker-less-scripts/setup.sh
+echo "== cargo run -p agent-server -- --help (the README's entry point)"
+cargo run --release --quiet -p agent-server -- --help > /dev/null
 echo "== cargo test"
 cargo test -p agent-server --release
 echo "== pytest"
