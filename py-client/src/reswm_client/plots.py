@@ -38,18 +38,15 @@ def load_runs(root: pathlib.Path) -> dict:
     return runs
 
 
-def _variants(by_variant: dict) -> list[str]:
-    return sorted(by_variant, key=lambda v: list(ORDER).index(v) if v in ORDER else 99)
+def _variants(variants) -> list[str]:
+    """In the paper's order, unknown names last."""
+    return sorted(variants, key=lambda v: list(ORDER).index(v) if v in ORDER else len(ORDER))
 
 
-def _stat(values) -> str:
+def _stat(values, digits: int = 1) -> str:
     values = np.asarray(values, dtype=float)
-    return f"{values.mean():.1f} ± {values.std():.1f}" if len(values) > 1 else f"{values.mean():.1f}"
-
-
-def _stat3(values) -> str:
-    values = np.asarray(values, dtype=float)
-    return f"{values.mean():.3f} ± {values.std():.3f}" if len(values) > 1 else f"{values.mean():.3f}"
+    mean = f"{values.mean():.{digits}f}"
+    return f"{mean} ± {values.std():.{digits}f}" if len(values) > 1 else mean
 
 
 def curves(env: str, by_variant: dict, path: pathlib.Path) -> None:
@@ -95,7 +92,7 @@ def traces(env: str, by_variant: dict, path: pathlib.Path) -> None:
 
 def table(runs: dict) -> str:
     envs = sorted(runs)
-    variants = sorted({v for e in envs for v in runs[e]}, key=lambda v: list(ORDER).index(v) if v in ORDER else 99)
+    variants = _variants({v for e in envs for v in runs[e]})
     lines = ["### Final evaluation return (mean ± std over seeds)", "",
              "| variant | " + " | ".join(envs) + " |", "|---|" + "---:|" * len(envs)]
     for v in variants:
@@ -111,8 +108,8 @@ def table(runs: dict) -> str:
             seeds = runs[e][v]
             last = [r["evals"][-1] for r in seeds]
             lines.append(f"| {e} | {ORDER.get(v, v)} | {len(seeds)} | {last[0]['env_steps']} | "
-                         f"{_stat3([x['mean_abs_change_mean'] for x in last])} | "
-                         f"{_stat3([x['smoothness_mean'] for x in last])} | {_stat([x['energy_mean'] for x in last])} |")
+                         f"{_stat([x['mean_abs_change_mean'] for x in last], 3)} | "
+                         f"{_stat([x['smoothness_mean'] for x in last], 3)} | {_stat([x['energy_mean'] for x in last])} |")
     return "\n".join(lines) + "\n"
 
 
