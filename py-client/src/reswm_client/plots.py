@@ -49,6 +49,12 @@ def _stat(values, digits: int = 1) -> str:
     return f"{mean} ± {values.std():.{digits}f}" if len(values) > 1 else mean
 
 
+def _save(fig, path: pathlib.Path) -> None:
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def curves(env: str, by_variant: dict, path: pathlib.Path) -> None:
     fig, (ax_steps, ax_wall) = plt.subplots(1, 2, figsize=(11, 4))
     for variant in _variants(by_variant):
@@ -70,9 +76,7 @@ def curves(env: str, by_variant: dict, path: pathlib.Path) -> None:
         ax.grid(alpha=0.3)
     ax_steps.legend(fontsize=8)
     fig.suptitle(env)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, path)
 
 
 def traces(env: str, by_variant: dict, path: pathlib.Path) -> None:
@@ -85,9 +89,7 @@ def traces(env: str, by_variant: dict, path: pathlib.Path) -> None:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     ax.set_title(env)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, path)
 
 
 def table(runs: dict) -> str:
