@@ -123,6 +123,8 @@ pub struct ReplayConfig {
 #[serde(deny_unknown_fields)]
 pub struct ActConfig {
     pub threads: i32,
+    pub batch_window_us: u64,
+    pub max_batch: usize,
 }
 
 impl Config {
@@ -218,6 +220,9 @@ impl Config {
         }
         if self.act.threads < 1 || t.threads < 1 {
             bail!("act.threads and train.threads must be >= 1");
+        }
+        if self.act.max_batch < 1 {
+            bail!("act.max_batch must be >= 1, got {}", self.act.max_batch);
         }
         Ok(())
     }

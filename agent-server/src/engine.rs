@@ -163,40 +163,87 @@ impl Engine {
             };
             self.take_snapshot();
             match cmd {
-                Command::Act { mut items, reply } => {
-                    // Merge the Acts already queued (of other sessions) into this forward pass.
-                    let mut replies = vec![(reply, items.len())];
-                    let mut seen: HashSet<u64> = items.iter().map(|(s, _)| *s).collect();
-                    while let Ok(next) = rx.try_recv() {
-                        match next {
-                            Command::Act { items: more, reply }
-                                if seen.len() + more.len() <= 4096
-                                    && more.iter().all(|(s, _)| !seen.contains(s))
-                                    && unique(&more) =>
-                            {
-                                seen.extend(more.iter().map(|(s, _)| *s));
-                                replies.push((reply, more.len()));
-                                items.extend(more);
-                            }
-                            other => {
-                                pending = Some(other);
-                                break;
-                            }
-                        }
-                    }
+                Command::Act { items, reply } => {
+                    let (items, replies) = self.gather(items, reply, &rx, &mut pending);
                     self.act_merged(items, replies);
                 }
-                Command::Open { spec, eval, reply } => {
-                    let _ = reply.send(self.open(spec, eval));
-                }
-                Command::Close { session, reply } => {
-                    let _ = reply.send(self.close(session));
-                }
-                Command::Observe { items, reply } => {
-                    let _ = reply.send(self.observe(items));
-                }
+                other => self.serve(other),
             }
         }
+    }
+
+    fn serve(&mut self, cmd: Command) {
+        match cmd {
+            Command::Act { items, reply } => {
+                let n = items.len();
+                self.act_merged(items, vec![(reply, n)]);
+            }
+            Command::Open { spec, eval, reply } => {
+                let _ = reply.send(self.open(spec, eval));
+            }
+            Command::Close { session, reply } => {
+                let _ = reply.send(self.close(session));
+            }
+            Command::Observe { items, reply } => {
+                let _ = reply.send(self.observe(items));
+            }
+        }
+    }
+
+    /// Dynamic batching: merges other sessions' Acts into this one's forward pass,
+    /// those already queued and those that arrive within `act.batch_window_us`, up to
+    /// `act.max_batch` sessions. It stops waiting as soon as no other open session
+    /// could send an Act (each is in the batch or owes an Observe), so a lone client
+    /// never waits. Observe, Open and Close that arrive meanwhile are served at once,
+    /// which lets their sessions' next Acts join. An Act that cannot join (a session
+    /// already in the batch) is left for the next round.
+    fn gather(
+        &mut self,
+        mut items: Vec<(u64, RawObs)>,
+        reply: Reply<Vec<ActionOut>>,
+        rx: &mpsc::Receiver<Command>,
+        pending: &mut Option<Command>,
+    ) -> (Vec<(u64, RawObs)>, Vec<(Reply<Vec<ActionOut>>, usize)>) {
+        let window = std::time::Duration::from_micros(self.cfg.act.batch_window_us);
+        let deadline = std::time::Instant::now() + window;
+        let max = self.cfg.act.max_batch;
+        let mut replies = vec![(reply, items.len())];
+        let mut seen: HashSet<u64> = items.iter().map(|(s, _)| *s).collect();
+        while seen.len() < max {
+            let next = match rx.try_recv() {
+                Ok(c) => c,
+                Err(_) if !self.others_may_act(&seen) => break,
+                Err(_) => {
+                    let left = deadline.saturating_duration_since(std::time::Instant::now());
+                    match rx.recv_timeout(left) {
+                        Ok(c) => c,
+                        Err(_) => break,
+                    }
+                }
+            };
+            match next {
+                Command::Act { items: more, reply }
+                    if seen.len() + more.len() <= max
+                        && more.iter().all(|(s, _)| !seen.contains(s))
+                        && unique(&more) =>
+                {
+                    seen.extend(more.iter().map(|(s, _)| *s));
+                    replies.push((reply, more.len()));
+                    items.extend(more);
+                }
+                act @ Command::Act { .. } => {
+                    *pending = Some(act);
+                    break;
+                }
+                other => self.serve(other),
+            }
+        }
+        (items, replies)
+    }
+
+    /// Whether an open session outside `batch` could still send an Act now.
+    fn others_may_act(&self, batch: &HashSet<u64>) -> bool {
+        self.sessions.iter().any(|(id, s)| !s.awaiting_observe && !batch.contains(id))
     }
 
     fn take_snapshot(&mut self) {
@@ -344,6 +391,8 @@ impl Engine {
                 }
             }
         }
+        self.stats.act_forward_passes.fetch_add(1, Ordering::Relaxed);
+        self.stats.act_items.fetch_add(items.len() as u64, Ordering::Relaxed);
         let cat_state = State::cat(&states);
         let det: Vec<bool> = items.iter().map(|(id, _)| self.sessions[id].eval).collect();
         let obs_b = Tensor::cat(&obs, 0);

@@ -126,6 +126,8 @@ impl Agent for AgentService {
             prefill_steps: self.cfg.train.prefill_steps,
             variant: self.cfg.model.variant.name().to_string(),
             config_toml: self.cfg.to_toml(),
+            act_forward_passes: Stats::get(&s.act_forward_passes),
+            act_items: Stats::get(&s.act_items),
         }))
     }
 

@@ -19,6 +19,9 @@ pub struct Stats {
     pub open_sessions: AtomicU32,
     pub episodes_stored: AtomicU64,
     pub replay_steps: AtomicU64,
+    /// Acting forward passes, and the session steps they served (dynamic batching's effect).
+    pub act_forward_passes: AtomicU64,
+    pub act_items: AtomicU64,
     pub trainer: Mutex<TrainerStatus>,
     pub spec: Mutex<Option<EnvSpec>>,
 }
