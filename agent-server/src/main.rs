@@ -13,6 +13,7 @@ use agent_server::learn::learner::Learner;
 use agent_server::learn::replay::Replay;
 use agent_server::learn::trainer::Trainer;
 use agent_server::pb::agent_server::AgentServer;
+use agent_server::pb::TrainerState;
 use agent_server::service::AgentService;
 use agent_server::stats::Stats;
 
@@ -134,13 +135,16 @@ async fn serve(addr: SocketAddr, cfg: Config, checkpoint_dir: Option<PathBuf>) -
         Trainer::spawn(cfg.clone(), checkpoint_dir, resumed, replay.clone(), stats.clone(), mailbox.clone());
     let (engine, acting_thread) =
         Engine::spawn(cfg.clone(), replay, stats.clone(), mailbox, trainer_handle.clone(), acting_start);
-    let service = AgentService::new(engine, trainer_handle, stats, cfg.clone());
+    let service = AgentService::new(engine, trainer_handle, stats.clone(), cfg.clone());
+    let (health, health_service) = tonic_health::server::health_reporter();
+    tokio::spawn(report_health(health, stats));
 
     let listener = tokio::net::TcpListener::bind(addr).await.with_context(|| format!("binding {addr}"))?;
     let local = listener.local_addr()?;
     // Tests and scripts wait for this exact line.
     tracing::info!("listening on {local}");
     Server::builder()
+        .add_service(health_service)
         .add_service(AgentServer::new(service).max_decoding_message_size(64 << 20))
         .serve_with_incoming_shutdown(tokio_stream::wrappers::TcpListenerStream::new(listener), shutdown_signal())
         .await?;
@@ -150,6 +154,27 @@ async fn serve(addr: SocketAddr, cfg: Config, checkpoint_dir: Option<PathBuf>) -
     acting_thread.join().ok();
     tracing::info!("trainer joined; bye");
     Ok(())
+}
+
+/// Standard gRPC health (grpc.health.v1): SERVING for "" and "reswm.v1.Agent" while the
+/// trainer is alive, NOT_SERVING once it has failed (acting still answers, but a run
+/// whose training stopped should not look healthy to a probe).
+async fn report_health(health: tonic_health::server::HealthReporter, stats: Arc<Stats>) {
+    use tonic_health::ServingStatus;
+    let mut last = None;
+    let mut tick = tokio::time::interval(std::time::Duration::from_millis(250));
+    loop {
+        tick.tick().await;
+        let status = match stats.trainer().state {
+            TrainerState::Failed => ServingStatus::NotServing,
+            _ => ServingStatus::Serving,
+        };
+        if last != Some(status) {
+            health.set_service_status("", status).await;
+            health.set_service_status(<AgentServer<AgentService> as tonic::server::NamedService>::NAME, status).await;
+            last = Some(status);
+        }
+    }
 }
 
 async fn shutdown_signal() {

@@ -26,6 +26,7 @@ from gymnasium import spaces
 try:
     from reswm_client._proto import agent_pb2 as pb
     from reswm_client._proto import agent_pb2_grpc as pb_grpc
+    from reswm_client._proto.health import health_pb2, health_pb2_grpc
 except ImportError as err:  # pragma: no cover - a set-up problem, not a code path
     raise ImportError(
         "the gRPC stubs are missing: run docker-less-scripts/setup.sh "
@@ -110,6 +111,7 @@ class AgentClient:
             ],
         )
         self._stub = pb_grpc.AgentStub(self._channel)
+        self._health = health_pb2_grpc.HealthStub(self._channel)
 
     def wait_ready(self, timeout: float = 30.0) -> "AgentClient":
         grpc.channel_ready_future(self._channel).result(timeout=timeout)
@@ -165,6 +167,11 @@ class AgentClient:
 
     def status(self) -> pb.StatusReply:
         return self._stub.Status(pb.StatusRequest(), timeout=self.timeout)
+
+    def health(self, service: str = "") -> str:
+        """Standard gRPC health check: "SERVING", or "NOT_SERVING" once training has failed."""
+        reply = self._health.Check(health_pb2.HealthCheckRequest(service=service), timeout=self.timeout)
+        return health_pb2.HealthCheckResponse.ServingStatus.Name(reply.status)
 
     def save_checkpoint(self) -> pb.SaveCheckpointReply:
         """Writes a checkpoint into the server's --checkpoint-dir."""
