@@ -81,6 +81,44 @@ pub struct ModelConfig {
     pub discrete_kappa: f64,
     pub actor_min_std: f64,
     pub actor_max_std: f64,
+    /// What the convolutions compute in; the weights are float32 either way.
+    pub conv_dtype: ConvDtype,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ConvDtype {
+    Float32,
+    Bfloat16,
+    /// bfloat16 where the CPU has bf16 instructions (AVX512-BF16), else float32.
+    Auto,
+}
+
+impl ConvDtype {
+    pub fn kind(self) -> tch::Kind {
+        let bf16 = match self {
+            ConvDtype::Float32 => false,
+            ConvDtype::Bfloat16 => true,
+            ConvDtype::Auto => cpu_has_bf16(),
+        };
+        if bf16 {
+            tch::Kind::BFloat16
+        } else {
+            tch::Kind::Float
+        }
+    }
+}
+
+fn cpu_has_bf16() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        // CPUs with AMX have AVX512-BF16 too (Sapphire Rapids and later).
+        std::arch::is_x86_feature_detected!("avx512bf16")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

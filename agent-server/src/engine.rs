@@ -13,7 +13,7 @@ use tokio::sync::oneshot;
 
 use crate::config::Config;
 use crate::error::Error;
-use crate::learn::replay::{Episode, Frames, Replay};
+use crate::learn::replay::{EpisodeBuilder, Frames, Replay};
 use crate::learn::trainer::{Mailbox, Request, TrainerHandle};
 use crate::model::rssm::State;
 use crate::model::{self, residual, ActInput, ResWm, Snapshot};
@@ -68,14 +68,6 @@ impl EngineHandle {
         self.tx.send(make(reply)).map_err(|_| Error::ShuttingDown)?;
         rx.await.map_err(|_| Error::ShuttingDown)?
     }
-}
-
-/// What an in-progress episode has collected so far.
-struct EpisodeBuilder {
-    obs: Frames,
-    actions: Vec<f32>,
-    inputs: Vec<f32>,
-    rewards: Vec<f32>,
 }
 
 /// The model state a session carries from one `Act` to the next.
@@ -433,9 +425,7 @@ impl Engine {
             });
             session.awaiting_observe = true;
             if let Some(ep) = &mut session.episode {
-                ep.obs.extend(&raw.into_frames());
-                ep.actions.extend_from_slice(&action);
-                ep.inputs.extend_from_slice(&input_rows[i as usize * u..(i as usize + 1) * u]);
+                ep.push_step(&raw.into_frames(), &action, &input_rows[i as usize * u..(i as usize + 1) * u]);
             }
             replies.push(ActionOut { session: id, action, residual: resid, env_action, discrete, version });
         }
@@ -484,7 +474,7 @@ impl Engine {
                 self.stats.steps_ingested.fetch_add(1, Ordering::SeqCst);
             }
             if let Some(ep) = &mut s.episode {
-                ep.rewards.push(t.reward);
+                ep.push_reward(t.reward);
             }
             if t.terminated || t.truncated {
                 s.carry = None;
@@ -500,24 +490,6 @@ impl Engine {
             }
         }
         Ok(Stats::get(&self.stats.steps_ingested))
-    }
-}
-
-impl EpisodeBuilder {
-    fn new(obs: &ObsSpec) -> Self {
-        EpisodeBuilder { obs: Frames::empty_for(obs), actions: vec![], inputs: vec![], rewards: vec![] }
-    }
-
-    fn finish(mut self, final_obs: Frames, terminated: bool, truncated: bool) -> Episode {
-        self.obs.extend(&final_obs);
-        Episode {
-            obs: self.obs,
-            actions: self.actions,
-            inputs: self.inputs,
-            rewards: self.rewards,
-            terminated,
-            truncated,
-        }
     }
 }
 

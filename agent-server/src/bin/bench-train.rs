@@ -1,7 +1,14 @@
-//! Seconds per full training step (world model + actor + critic) at each preset,
-//! on pixels (64x64x3) and on vectors (dm-control cartpole's 5 floats).
+//! Seconds per full training step (world model + actor + critic) and peak memory, at
+//! each preset, on pixels (64x64x3) and on vectors (dm-control cartpole's 5 floats).
+//! Each row runs in a child process of its own, so its peak resident memory is its own.
 //!
-//!   cargo run --release --bin bench-train -- [--presets "tiny cpu cpu,dmc-proprio"] [--steps 5] [--threads 2]
+//!   cargo run --release --bin bench-train -- [--presets "tiny cpu dv3-small dv3-default"]
+//!       [--obs pixels,vector] [--steps 5] [--threads 2] [--set key=value ...]
+//!
+//! Besides the presets, `dv3-small` and `dv3-default` are the sizes of the DreamerV3
+//! reference figures in issue 6 (laid over `cpu`): deter 200 / 512, MLP units 200 / 512,
+//! CNN depth 16 / 32, batch 16 x 50 / 16 x 64. Our latent stays 32 Gaussian dims.
+use std::collections::BTreeMap;
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -10,12 +17,31 @@ use agent_server::learn::learner::Learner;
 use agent_server::learn::replay::{assemble, Episode, Frames, Rng};
 use agent_server::spec::{ActionSpace, EnvSpec, ObsSpec};
 
+fn args() -> Vec<String> {
+    std::env::args().collect()
+}
+
 fn arg(name: &str, default: &str) -> String {
-    let args: Vec<String> = std::env::args().collect();
-    args.iter()
-        .position(|a| a == name)
-        .and_then(|i| args.get(i + 1).cloned())
-        .unwrap_or_else(|| default.to_string())
+    let a = args();
+    a.iter().position(|x| x == name).and_then(|i| a.get(i + 1).cloned()).unwrap_or_else(|| default.to_string())
+}
+
+fn all(name: &str) -> Vec<String> {
+    let a = args();
+    a.windows(2).filter(|w| w[0] == name).map(|w| w[1].clone()).collect()
+}
+
+/// A preset name, or one of the DreamerV3 reference sizes, as a config.
+fn config(name: &str, sets: &[String]) -> anyhow::Result<Config> {
+    let extra: &[&str] = match name {
+        "dv3-small" => &["model.deter=200", "model.mlp_units=200", "model.cnn_depth=16", "train.batch_size=16", "train.seq_len=50"],
+        "dv3-default" => &["model.deter=512", "model.mlp_units=512", "model.cnn_depth=32", "train.batch_size=16", "train.seq_len=64"],
+        _ => &[],
+    };
+    let preset = if extra.is_empty() { name } else { "cpu" };
+    let mut all: Vec<String> = extra.iter().map(|s| s.to_string()).collect();
+    all.extend(sets.iter().cloned());
+    Config::load(preset, None, &all)
 }
 
 fn episode(spec: &EnvSpec, len: usize, rng: &mut Rng) -> Episode {
@@ -36,49 +62,102 @@ fn episode(spec: &EnvSpec, len: usize, rng: &mut Rng) -> Episode {
     }
 }
 
-fn main() -> anyhow::Result<()> {
-    let presets = arg("--presets", "tiny cpu");
-    let steps: usize = arg("--steps", "5").parse()?;
-    let threads: i32 = arg("--threads", "2").parse()?;
-    tch::set_num_threads(threads);
-    println!("| preset | obs | batch x len | horizon | s / step | grad steps / s |");
-    println!("|---|---|---|---|---|---|");
-    let mut breakdown = Vec::new();
-    for preset in presets.split_whitespace() {
-        let cfg = Config::load(preset, None, &[])?;
-        for (label, obs) in [
-            ("pixels 64x64x3", ObsSpec::Pixels { height: 64, width: 64, channels: 3 }),
-            ("vector 5", ObsSpec::Vector { dim: 5 }),
-        ] {
-            let spec = EnvSpec { obs, action: ActionSpace::Box { low: vec![-1.0], high: vec![1.0] } };
-            let (b, l) = (cfg.train.batch_size as usize, cfg.train.seq_len as usize);
-            let mut rng = Rng::new(0);
-            let eps: Vec<_> = (0..b).map(|_| (Arc::new(episode(&spec, l, &mut rng)), 0)).collect();
-            let batch = assemble(&eps, l, &spec, cfg.device());
-            tch::manual_seed(0);
-            let mut learner = Learner::new(&cfg, &spec, None);
-            learner.train_step(&batch)?; // warm-up
-            let start = Instant::now();
-            let mut phases: std::collections::BTreeMap<String, f64> = Default::default();
-            for _ in 0..steps {
-                for (k, v) in learner.train_step(&batch)? {
-                    if let Some(phase) = k.strip_prefix("time/") {
-                        *phases.entry(phase.to_string()).or_default() += v / steps as f64;
-                    }
-                }
+fn obs_spec(obs: &str) -> ObsSpec {
+    match obs {
+        "pixels" => ObsSpec::Pixels { height: 64, width: 64, channels: 3 },
+        _ => ObsSpec::Vector { dim: 5 },
+    }
+}
+
+/// Peak resident memory of this process, in bytes (VmHWM).
+fn peak_rss() -> u64 {
+    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmHWM:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<u64>().ok())
+        .map_or(0, |kb| kb * 1024)
+}
+
+/// One row, in this process: a warm-up step, then `steps` timed ones.
+fn child(name: &str, obs: &str, steps: usize, sets: &[String]) -> anyhow::Result<()> {
+    let cfg = config(name, sets)?;
+    tch::set_num_threads(arg("--threads", "2").parse()?);
+    let spec = EnvSpec { obs: obs_spec(obs), action: ActionSpace::Box { low: vec![-1.0], high: vec![1.0] } };
+    let (b, l) = (cfg.train.batch_size as usize, cfg.train.seq_len as usize);
+    let mut rng = Rng::new(0);
+    let eps: Vec<_> = (0..b).map(|_| (Arc::new(episode(&spec, l, &mut rng)), 0)).collect();
+    let batch = assemble(&eps, l, &spec, cfg.device());
+    tch::manual_seed(0);
+    let mut learner = Learner::new(&cfg, &spec, None);
+    learner.train_step(&batch)?; // warm-up
+    let start = Instant::now();
+    let mut phases: BTreeMap<String, f64> = Default::default();
+    for _ in 0..steps {
+        for (k, v) in learner.train_step(&batch)? {
+            if let Some(phase) = k.strip_prefix("time/") {
+                *phases.entry(phase.to_string()).or_default() += v / steps as f64;
             }
-            let per = start.elapsed().as_secs_f64() / steps as f64;
-            println!("| {preset} | {label} | {b} x {l} | {} | {per:.3} | {:.2} |", cfg.train.horizon, 1.0 / per);
-            breakdown.push((format!("{preset} {label}"), phases));
+        }
+    }
+    let per = start.elapsed().as_secs_f64() / steps as f64;
+    let m = &cfg.model;
+    let label = match spec.obs {
+        ObsSpec::Pixels { .. } => "pixels 64x64x3",
+        ObsSpec::Vector { .. } => "vector 5",
+    };
+    let phases: Vec<String> = phases.iter().map(|(k, v)| format!("{k}={v:.4}")).collect();
+    println!(
+        "ROW|{name}|{label}|{}/{}/{}|{b} x {l}|{:?}|{per:.3}|{:.2}|{:.2}|{}",
+        m.deter,
+        m.mlp_units,
+        m.cnn_depth,
+        m.conv_dtype.kind(),
+        1.0 / per,
+        peak_rss() as f64 / (1u64 << 30) as f64,
+        phases.join(",")
+    );
+    Ok(())
+}
+
+fn main() -> anyhow::Result<()> {
+    let steps: usize = arg("--steps", "5").parse()?;
+    let sets = all("--set");
+    if let Some(one) = all("--child").first() {
+        let (name, obs) = one.split_once('/').expect("--child preset/obs");
+        return child(name, obs, steps, &sets);
+    }
+    let presets = arg("--presets", "tiny cpu");
+    let obs = arg("--obs", "pixels,vector");
+    println!("| preset | obs | deter/units/depth | batch x len | conv dtype | s / step | grad steps / s | peak GiB |");
+    println!("|---|---|---|---|---|---:|---:|---:|");
+    let mut breakdown = Vec::new();
+    for name in presets.split_whitespace() {
+        config(name, &sets)?; // a bad name or --set fails here, once
+        for o in obs.split(',') {
+            let mut cmd = std::process::Command::new(std::env::current_exe()?);
+            cmd.args(["--child", &format!("{name}/{o}"), "--steps", &steps.to_string()]);
+            cmd.args(["--threads", &arg("--threads", "2")]);
+            for s in &sets {
+                cmd.args(["--set", s]);
+            }
+            let out = cmd.output()?;
+            let text = String::from_utf8_lossy(&out.stdout);
+            let Some(row) = text.lines().find_map(|l| l.strip_prefix("ROW|")) else {
+                anyhow::bail!("{name}/{o} failed: {}", String::from_utf8_lossy(&out.stderr));
+            };
+            let cells: Vec<&str> = row.split('|').collect();
+            println!("| {} |", cells[..8].join(" | "));
+            breakdown.push((format!("{} {}", cells[0], cells[1]), cells[8].to_string()));
         }
     }
     // Where a step's time goes, per phase (seconds, mean over the timed steps).
     if let Some((_, first)) = breakdown.first() {
-        let names: Vec<&String> = first.keys().collect();
-        println!("\n| preset, obs | {} |", names.iter().map(|n| n.as_str()).collect::<Vec<_>>().join(" | "));
+        let names: Vec<&str> = first.split(',').filter_map(|kv| kv.split_once('=')).map(|(k, _)| k).collect();
+        println!("\n| preset, obs | {} |", names.join(" | "));
         println!("|---|{}", "---:|".repeat(names.len()));
         for (label, phases) in &breakdown {
-            let cells: Vec<String> = names.iter().map(|n| format!("{:.3}", phases[*n])).collect();
+            let cells: Vec<&str> = phases.split(',').filter_map(|kv| kv.split_once('=')).map(|(_, v)| v).collect();
             println!("| {label} | {} |", cells.join(" | "));
         }
     }

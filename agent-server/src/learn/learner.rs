@@ -200,7 +200,9 @@ pub fn check_compatible(saved: &Config, running: &Config) -> Result<()> {
             saved.model.variant.name()
         );
     }
-    if saved.model != running.model {
+    // The weights are float32 whatever the convolutions compute in, so that may differ.
+    let same = crate::config::ModelConfig { conv_dtype: running.model.conv_dtype, ..saved.model.clone() };
+    if same != running.model {
         bail!(
             "the checkpoint's model config differs from this server's:\n  checkpoint: {:?}\n  server:     {:?}",
             saved.model,
@@ -441,6 +443,13 @@ pub(crate) mod tests {
         other.model.deter += 1;
         let err = Learner::load(&path, &other).err().expect("refused");
         assert!(format!("{err:#}").contains("model config differs"), "{err:#}");
+        // What the convolutions compute in is not part of the weights: that loads.
+        let mut other = cfg.clone();
+        other.model.conv_dtype = match cfg.model.conv_dtype {
+            crate::config::ConvDtype::Float32 => crate::config::ConvDtype::Bfloat16,
+            _ => crate::config::ConvDtype::Float32,
+        };
+        assert!(Learner::load(&path, &other).is_ok());
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -37,6 +37,13 @@ impl Frames {
             Frames::F32(v) => v.len() * 4,
         }
     }
+
+    fn shrink_to_fit(&mut self) {
+        match self {
+            Frames::U8(v) => v.shrink_to_fit(),
+            Frames::F32(v) => v.shrink_to_fit(),
+        }
+    }
 }
 
 /// One finished episode: `len` transitions and `len + 1` observations.
@@ -63,6 +70,59 @@ impl Episode {
 
     pub fn bytes(&self) -> usize {
         self.obs.bytes() + 4 * (self.actions.len() + self.inputs.len() + self.rewards.len())
+    }
+}
+
+/// An episode in progress, as the acting engine collects it step by step.
+#[derive(Debug)]
+pub struct EpisodeBuilder {
+    obs: Frames,
+    actions: Vec<f32>,
+    inputs: Vec<f32>,
+    rewards: Vec<f32>,
+}
+
+impl EpisodeBuilder {
+    pub fn new(obs: &ObsSpec) -> Self {
+        EpisodeBuilder { obs: Frames::empty_for(obs), actions: vec![], inputs: vec![], rewards: vec![] }
+    }
+
+    /// `o_t` and what was chosen at it.
+    pub fn push_step(&mut self, obs: &Frames, action: &[f32], input: &[f32]) {
+        self.obs.extend(obs);
+        self.actions.extend_from_slice(action);
+        self.inputs.extend_from_slice(input);
+    }
+
+    /// The reward that followed the last step.
+    pub fn push_reward(&mut self, reward: f32) {
+        self.rewards.push(reward);
+    }
+
+    pub fn len(&self) -> usize {
+        self.rewards.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.rewards.is_empty()
+    }
+
+    /// Appends the last observation. The buffers grew by doubling; shrinking them
+    /// keeps replay at its nominal bytes per step instead of up to twice that.
+    pub fn finish(mut self, final_obs: Frames, terminated: bool, truncated: bool) -> Episode {
+        self.obs.extend(&final_obs);
+        self.obs.shrink_to_fit();
+        for v in [&mut self.actions, &mut self.inputs, &mut self.rewards] {
+            v.shrink_to_fit();
+        }
+        Episode {
+            obs: self.obs,
+            actions: self.actions,
+            inputs: self.inputs,
+            rewards: self.rewards,
+            terminated,
+            truncated,
+        }
     }
 }
 

@@ -107,6 +107,7 @@ impl ResWm {
                 width,
                 channels,
                 cfg.cnn_depth,
+                cfg.conv_dtype.kind(),
             )),
             ObsSpec::Vector { dim } => Decoder::Vector(Mlp::new(&vs / "decoder", feat, units, layers, dim)),
         };

@@ -24,7 +24,8 @@ pub struct Odl {
 
 impl Odl {
     pub fn new(vs: nn::Path, obs: &ObsSpec, cfg: &ModelConfig) -> Self {
-        let net = |p: nn::Path| ObsNet::new(p, obs, cfg.cnn_depth, cfg.mlp_units, cfg.mlp_layers);
+        let dtype = cfg.conv_dtype.kind();
+        let net = |p: nn::Path| ObsNet::new(p, obs, cfg.cnn_depth, cfg.mlp_units, cfg.mlp_layers, dtype);
         let f = net(&vs / "f");
         let difference = cfg.variant.difference_encoder();
         let f_prev = (difference && !cfg.shared_odl_encoder).then(|| net(&vs / "f_prev"));

@@ -1,0 +1,78 @@
+//! The acting forward pass alone (ODL → RSSM posterior → residual actor), without
+//! gRPC or the engine: the floor under `Act`'s latency. No autograd, `act.threads`
+//! intra-op threads, as the acting thread runs it.
+//!
+//!   cargo run --release --bin bench-act -- [--preset cpu] [--iters 300]
+use std::time::Instant;
+
+use agent_server::config::Config;
+use agent_server::model::{self, ActInput};
+use agent_server::spec::{ActionSpace, EnvSpec, ObsSpec};
+use tch::{Device, Kind, Tensor};
+
+fn arg(name: &str, default: &str) -> String {
+    let args: Vec<String> = std::env::args().collect();
+    args.iter()
+        .position(|a| a == name)
+        .and_then(|i| args.get(i + 1).cloned())
+        .unwrap_or_else(|| default.to_string())
+}
+
+fn percentile(sorted: &[f64], p: f64) -> f64 {
+    sorted[((sorted.len() - 1) as f64 * p).round() as usize]
+}
+
+fn main() -> anyhow::Result<()> {
+    let preset = arg("--preset", "cpu");
+    let iters: usize = arg("--iters", "300").parse()?;
+    let cfg = Config::load(&preset, None, &[])?;
+    tch::set_num_threads(cfg.act.threads);
+    println!("| preset | obs | sessions per pass | p50 ms | p99 ms | µs per session (p50) |");
+    println!("|---|---|---:|---:|---:|---:|");
+    for (label, obs) in [
+        ("pixels 64x64x3", ObsSpec::Pixels { height: 64, width: 64, channels: 3 }),
+        ("vector 5", ObsSpec::Vector { dim: 5 }),
+    ] {
+        let spec = EnvSpec { obs: obs.clone(), action: ActionSpace::Box { low: vec![-1.0], high: vec![1.0] } };
+        tch::manual_seed(0);
+        let (_vs, m) = model::build(&cfg.model, &spec, Device::Cpu);
+        for b in [1i64, 8, 32] {
+            let mut shape = vec![b];
+            shape.extend(obs.shape().iter().map(|&d| d as i64));
+            let o = match obs {
+                ObsSpec::Pixels { .. } => Tensor::randint(256, shape.as_slice(), (Kind::Uint8, Device::Cpu)),
+                ObsSpec::Vector { .. } => Tensor::randn(shape.as_slice(), (Kind::Float, Device::Cpu)),
+            };
+            let state = m.rssm.initial(b, Device::Cpu);
+            let prev_input = Tensor::zeros([b, m.input_dim], (Kind::Float, Device::Cpu));
+            let prev_action = Tensor::zeros([b, 1], (Kind::Float, Device::Cpu));
+            let det = Tensor::zeros([b], (Kind::Bool, Device::Cpu));
+            let mut times = Vec::with_capacity(iters);
+            for i in 0..iters + 20 {
+                let start = Instant::now();
+                let out = tch::no_grad(|| {
+                    m.act(&ActInput {
+                        obs: &o,
+                        prev_obs: &o,
+                        prev_state: &state,
+                        prev_input: &prev_input,
+                        prev_action: &prev_action,
+                        deterministic: &det,
+                    })
+                });
+                std::hint::black_box(out.action.double_value(&[0, 0]));
+                if i >= 20 {
+                    times.push(start.elapsed().as_secs_f64() * 1e3);
+                }
+            }
+            times.sort_by(f64::total_cmp);
+            let p50 = percentile(&times, 0.5);
+            println!(
+                "| {preset} | {label} | {b} | {p50:.3} | {:.3} | {:.0} |",
+                percentile(&times, 0.99),
+                p50 * 1e3 / b as f64
+            );
+        }
+    }
+    Ok(())
+}

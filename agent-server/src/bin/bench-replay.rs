@@ -1,0 +1,72 @@
+//! Replay: bytes per stored 64x64x3 step (as replay counts them, and as the process's
+//! resident memory grows) and sequence-sampling throughput.
+//!
+//!   cargo run --release --bin bench-replay -- [--steps 20000] [--episode 500]
+use std::time::Instant;
+
+use agent_server::learn::replay::{assemble, EpisodeBuilder, Frames, Replay, Rng};
+use agent_server::spec::{ActionSpace, EnvSpec, ObsSpec};
+use tch::Device;
+
+fn arg(name: &str, default: &str) -> String {
+    let args: Vec<String> = std::env::args().collect();
+    args.iter()
+        .position(|a| a == name)
+        .and_then(|i| args.get(i + 1).cloned())
+        .unwrap_or_else(|| default.to_string())
+}
+
+/// Resident set size in bytes, from /proc/self/statm.
+fn rss() -> u64 {
+    let statm = std::fs::read_to_string("/proc/self/statm").unwrap_or_default();
+    let pages: u64 = statm.split_whitespace().nth(1).and_then(|p| p.parse().ok()).unwrap_or(0);
+    pages * 4096
+}
+
+fn main() -> anyhow::Result<()> {
+    let steps: usize = arg("--steps", "20000").parse()?;
+    let ep_len: usize = arg("--episode", "500").parse()?;
+    let obs = ObsSpec::Pixels { height: 64, width: 64, channels: 3 };
+    let a = 6; // cheetah's action dimension: the largest of the cheap dm-control tasks
+    let spec = EnvSpec { obs: obs.clone(), action: ActionSpace::Box { low: vec![-1.0; a], high: vec![1.0; a] } };
+    let frame_bytes = obs.numel();
+    let mut rng = Rng::new(0);
+    let frame = |rng: &mut Rng| Frames::U8((0..frame_bytes).map(|_| rng.next_u64() as u8).collect());
+    let frames: Vec<Frames> = (0..64).map(|_| frame(&mut rng)).collect();
+
+    let mut replay = Replay::new(u64::MAX);
+    let before = rss();
+    let mut k = 0;
+    while (replay.steps() as usize) < steps {
+        // Step by step, as the acting engine collects an episode.
+        let mut ep = EpisodeBuilder::new(&obs);
+        for _ in 0..ep_len {
+            ep.push_step(&frames[k % frames.len()], &[0.5; 6], &[0.1; 6]);
+            ep.push_reward(1.0);
+            k += 1;
+        }
+        replay.add(ep.finish(frames[k % frames.len()].clone(), false, true));
+    }
+    let grown = rss().saturating_sub(before);
+    let n = replay.steps() as f64;
+    println!("| replay, {} steps of 64x64x3 uint8 + {a}-dim actions, {ep_len}-step episodes | bytes / step | KiB / step |", n);
+    println!("|---|---:|---:|");
+    println!("| counted by replay (frames, actions, inputs, rewards) | {:.0} | {:.2} |", replay.bytes() as f64 / n, replay.bytes() as f64 / n / 1024.0);
+    println!("| resident memory growth of the process | {:.0} | {:.2} |", grown as f64 / n, grown as f64 / n / 1024.0);
+    println!("| one 64x64x3 uint8 frame | {frame_bytes} | {:.2} |", frame_bytes as f64 / 1024.0);
+
+    println!("\n| sampling (pick + assemble into tensors) | batch x len | ms / batch | batches / s | steps / s |");
+    println!("|---|---|---:|---:|---:|");
+    for (b, l) in [(16usize, 50usize), (16, 64), (50, 50)] {
+        let iters = 30;
+        let start = Instant::now();
+        for _ in 0..iters {
+            let picks = replay.pick(b, l, &mut rng).expect("long enough");
+            let batch = assemble(&picks, l, &spec, Device::Cpu);
+            std::hint::black_box(&batch);
+        }
+        let per = start.elapsed().as_secs_f64() / iters as f64;
+        println!("| {} episodes | {b} x {l} | {:.2} | {:.0} | {:.0} |", replay.episodes(), per * 1e3, 1.0 / per, (b * l) as f64 / per);
+    }
+    Ok(())
+}

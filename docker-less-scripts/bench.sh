@@ -1,0 +1,40 @@
+#!/usr/bin/env bash
+# Every benchmark, one after another: gradient step per preset (and at the DreamerV3
+# reference sizes, float32 and bfloat16 convolutions), the acting forward pass alone,
+# Act latency / throughput over loopback gRPC, the client loop, replay. Run it on an
+# otherwise idle machine; ~10 minutes on 2 cores. The tables go to stdout and to
+# docker-less-scripts/results/bench/bench.md.
+set -euo pipefail
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$root"
+bash docker-less-scripts/setup.sh >&2
+cargo build --release --quiet -p agent-server --bins
+bin="${CARGO_TARGET_DIR:-$root/target}/release"
+export RESWM_SERVER_BIN="$bin/agent-server"
+mkdir -p docker-less-scripts/results/bench
+out=docker-less-scripts/results/bench/bench.md
+{
+    echo "# bench.sh, $(date -u '+%Y-%m-%d %H:%M UTC')"
+    echo
+    echo "$(lscpu | sed -n 's/^Model name: *//p'), $(nproc) cores, $(free -g | awk '/Mem:/ {print $2}') GiB;" \
+         "load average before: $(cut -d' ' -f1-3 /proc/loadavg)"
+    echo
+    echo "## Gradient step (bench-train, 2 libtorch threads)"
+    echo
+    "$bin/bench-train" --presets "tiny cpu cpu,dmc-proprio dv3-small dv3-default paper" --steps 3
+    echo
+    echo "The DreamerV3 reference sizes with float32 convolutions:"
+    echo
+    "$bin/bench-train" --presets "dv3-small dv3-default" --obs pixels --steps 3 --set 'model.conv_dtype="float32"' | head -4
+    echo
+    echo "## Acting forward pass alone (bench-act, act.threads)"
+    echo
+    "$bin/bench-act"
+    echo
+    echo "## Act over gRPC, throughput, client loop (python -m reswm_client.bench all)"
+    .venv/bin/python -m reswm_client.bench all
+    echo
+    echo "## Replay (bench-replay)"
+    echo
+    "$bin/bench-replay"
+} | tee "$out"

@@ -1,0 +1,175 @@
+"""Benchmarks of the serving path, from the Python client: programs that print tables.
+
+    python -m reswm_client.bench latency      # Act p50/p99 over loopback gRPC, alone and while training
+    python -m reswm_client.bench throughput   # aggregate actions/s with 1, 8 and 32 concurrent clients
+    python -m reswm_client.bench client-loop  # runner steps/s against raw env stepping with rendering
+    python -m reswm_client.bench all
+
+Each starts its own server (preset ``cpu`` unless --preset says otherwise) with a 64x64x3
+observation and a 6-dim action (cheetah's). Only the client's call is timed: observation
+encoding, the RPC, the server's batching and forward pass, and decoding the reply.
+"""
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import time
+
+import numpy as np
+from gymnasium import spaces
+
+from reswm_client.client import AgentClient
+from reswm_client.server import LocalServer
+
+OBS = spaces.Box(0, 255, (64, 64, 3), np.uint8)
+ACT = spaces.Box(-1.0, 1.0, (6,), np.float32)
+
+
+def _frames(n: int, seed: int = 0) -> list[np.ndarray]:
+    rng = np.random.default_rng(seed)
+    return [rng.integers(0, 256, OBS.shape, dtype=np.uint8) for _ in range(n)]
+
+
+def _pct(ms: list[float]) -> tuple[float, float]:
+    a = np.asarray(ms)
+    return float(np.percentile(a, 50)), float(np.percentile(a, 99))
+
+
+def _time_acts(agent, frames, n: int, end_every: int | None = None) -> list[float]:
+    """``n`` timed Acts, each followed by an untimed Observe; episodes end every ``end_every`` steps."""
+    out = []
+    for t in range(n):
+        obs = frames[t % len(frames)]
+        start = time.perf_counter()
+        agent.act(obs)
+        out.append((time.perf_counter() - start) * 1e3)
+        done = end_every is not None and (t + 1) % end_every == 0
+        agent.observe(frames[(t + 1) % len(frames)], 0.0, False, done)
+    return out
+
+
+def latency(preset: str, n: int) -> None:
+    # The trainer waits for prefill until an episode is stored, so "alone" means no
+    # training at all; then episodes end and an unbounded train ratio keeps it busy.
+    args = ["--set", "train.prefill_steps=200", "--set", "train.train_ratio=1e9"]
+    frames = _frames(32)
+    with LocalServer(preset=preset, args=tuple(args)) as server, AgentClient(server.address) as c:
+        agent = c.open_session(OBS, ACT)
+        _time_acts(agent, frames, 30)  # warm-up: model build, first passes
+        noop = []
+        for _ in range(n):
+            start = time.perf_counter()
+            c.health()
+            noop.append((time.perf_counter() - start) * 1e3)
+        alone = _time_acts(agent, frames, n)
+        # Episodes now end every 100 steps: past prefill, the trainer starts.
+        _time_acts(agent, frames, 300, end_every=100)
+        deadline = time.monotonic() + 120
+        while c.status().gradient_steps < 1 and time.monotonic() < deadline:
+            time.sleep(0.1)
+        g0 = c.status().gradient_steps
+        training = _time_acts(agent, frames, n, end_every=100)
+        st = c.status()
+        assert st.gradient_steps > g0, "the trainer did not train while Act latency was measured"
+    print(f"\n| Act over loopback gRPC, preset {preset}, 64x64x3 uint8, {n} calls | p50 ms | p99 ms |")
+    print("|---|---:|---:|")
+    for label, ms in [
+        ("no-op RPC (grpc.health.v1 Check)", noop),
+        ("Act, trainer idle", alone),
+        (f"Act, trainer running ({st.gradient_steps - g0} gradient steps meanwhile)", training),
+    ]:
+        p50, p99 = _pct(ms)
+        print(f"| {label} | {p50:.2f} | {p99:.2f} |")
+
+
+def _client(address: str, steps: int, seed: int, start_at: float, out) -> None:
+    frames = _frames(8, seed)
+    with AgentClient(address) as c:
+        agent = c.open_session(OBS, ACT)
+        agent.act(frames[0])
+        agent.observe(frames[1], 0.0, False, False)
+        while time.time() < start_at:
+            time.sleep(0.001)
+        t0 = time.perf_counter()
+        ms = _time_acts(agent, frames, steps)
+        out.put((steps, time.perf_counter() - t0, ms))
+
+
+def throughput(preset: str, steps: int, clients=(1, 8, 32)) -> None:
+    print(f"\n| concurrent clients (processes), preset {preset} | actions / s (all) | vs 1 client | Act p50 ms | Act p99 ms | sessions per forward pass |")
+    print("|---:|---:|---:|---:|---:|---:|")
+    base = None
+    ctx = mp.get_context("spawn")
+    for n in clients:
+        with LocalServer(preset=preset) as server, AgentClient(server.address) as c:
+            warm = c.open_session(OBS, ACT)
+            warm.act(_frames(1)[0])  # the model is built before anyone is timed
+            warm.close()
+            out = ctx.Queue()
+            start_at = time.time() + 3.0 + 0.1 * n  # every process imported and connected
+            procs = [ctx.Process(target=_client, args=(server.address, steps, k, start_at, out)) for k in range(n)]
+            for p in procs:
+                p.start()
+            results = [out.get(timeout=600) for _ in procs]
+            for p in procs:
+                p.join()
+            st = c.status()
+        total = sum(r[0] for r in results)
+        wall = max(r[1] for r in results)
+        rate = total / wall
+        base = base or rate
+        p50, p99 = _pct([m for r in results for m in r[2]])
+        batch = st.act_items / max(st.act_forward_passes, 1)
+        print(f"| {n} | {rate:.0f} | {rate / base:.1f}x | {p50:.2f} | {p99:.2f} | {batch:.1f} |")
+
+
+def client_loop(preset: str, steps: int, env_id: str = "dmc/cartpole-swingup") -> None:
+    from reswm_client.runner import make_env
+
+    env = make_env(env_id)
+    env.reset(seed=0)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        _, _, term, trunc, _ = env.step(env.action_space.sample())
+        if term or trunc:
+            env.reset()
+    raw = steps / (time.perf_counter() - t0)
+    with LocalServer(preset=preset) as server, AgentClient(server.address) as c:
+        agent = c.open_session(env.observation_space, env.action_space)
+        obs, _ = env.reset(seed=0)
+        agent.act(obs)  # the model is built before timing
+        agent.observe(obs, 0.0, False, True)
+        obs, _ = env.reset(seed=1)
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            obs, reward, term, trunc, _ = env.step(agent.act(obs))
+            agent.observe(obs, reward, term, trunc)
+            if term or trunc:
+                obs, _ = env.reset()
+        served = steps / (time.perf_counter() - t0)
+    rep = getattr(env.unwrapped, "action_repeat", None) or getattr(env, "action_repeat", 1)
+    print(f"\n| {env_id}, pixels 64x64x3, action repeat {rep}, {steps} agent steps | agent steps / s | ms / step |")
+    print("|---|---:|---:|")
+    print(f"| raw env (physics + rendering, random actions) | {raw:.0f} | {1e3 / raw:.2f} |")
+    print(f"| env + Act + Observe against the server (preset {preset}) | {served:.0f} | {1e3 / served:.2f} |")
+    print(f"| the agent's share per step | | {1e3 / served - 1e3 / raw:.2f} |")
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("what", choices=["latency", "throughput", "client-loop", "all"])
+    parser.add_argument("--preset", default="cpu")
+    parser.add_argument("--calls", type=int, default=1000, help="timed Acts per latency row")
+    parser.add_argument("--steps", type=int, default=300, help="Acts per client in the throughput rows")
+    parser.add_argument("--loop-steps", type=int, default=1000)
+    a = parser.parse_args(argv)
+    if a.what in ("latency", "all"):
+        latency(a.preset, a.calls)
+    if a.what in ("throughput", "all"):
+        throughput(a.preset, a.steps)
+    if a.what in ("client-loop", "all"):
+        client_loop(a.preset, a.loop_steps)
+
+
+if __name__ == "__main__":
+    main()
