@@ -155,6 +155,7 @@ pub struct TrainConfig {
 #[serde(deny_unknown_fields)]
 pub struct ReplayConfig {
     pub capacity_steps: u64,
+    pub max_episode_steps: usize,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -163,6 +164,7 @@ pub struct ActConfig {
     pub threads: i32,
     pub batch_window_us: u64,
     pub max_batch: usize,
+    pub session_idle_s: u64,
 }
 
 impl Config {
@@ -258,6 +260,9 @@ impl Config {
         }
         if self.act.threads < 1 || t.threads < 1 {
             bail!("act.threads and train.threads must be >= 1");
+        }
+        if self.replay.max_episode_steps < 1 {
+            bail!("replay.max_episode_steps must be >= 1, got {}", self.replay.max_episode_steps);
         }
         if self.act.max_batch < 1 {
             bail!("act.max_batch must be >= 1, got {}", self.act.max_batch);

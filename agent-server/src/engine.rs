@@ -7,13 +7,14 @@ use std::sync::atomic::Ordering;
 use std::sync::mpsc;
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
 
 use tch::{nn, Device, Kind, Tensor};
 use tokio::sync::oneshot;
 
 use crate::config::Config;
 use crate::error::Error;
-use crate::learn::replay::{EpisodeBuilder, Frames, Replay};
+use crate::learn::replay::{Episode, EpisodeBuilder, Frames, Replay};
 use crate::learn::trainer::{Mailbox, Request, TrainerHandle};
 use crate::model::rssm::State;
 use crate::model::{self, residual, ActInput, ResWm, Snapshot};
@@ -86,6 +87,8 @@ struct Session {
     awaiting_observe: bool,
     /// `None` for eval sessions, which store nothing.
     episode: Option<EpisodeBuilder>,
+    /// When a call last named this session (idle sessions are reclaimed).
+    last_call: Instant,
 }
 
 struct Acting {
@@ -105,7 +108,11 @@ pub struct Engine {
     stats: Arc<Stats>,
     mailbox: Mailbox,
     trainer: TrainerHandle,
+    last_reap: Instant,
 }
+
+/// How often idle sessions are looked for.
+const REAP_EVERY: Duration = Duration::from_secs(1);
 
 impl Engine {
     pub fn spawn(
@@ -128,6 +135,7 @@ impl Engine {
             stats,
             mailbox,
             trainer,
+            last_reap: Instant::now(),
         };
         if let Some((spec, weights)) = resumed {
             engine.install_model(&spec, &weights);
@@ -146,11 +154,15 @@ impl Engine {
     fn run(&mut self, rx: mpsc::Receiver<Command>) {
         let mut pending: Option<Command> = None;
         loop {
+            if self.last_reap.elapsed() >= REAP_EVERY {
+                self.reap_idle();
+            }
             let cmd = match pending.take() {
                 Some(c) => c,
-                None => match rx.recv() {
+                None => match rx.recv_timeout(REAP_EVERY) {
                     Ok(c) => c,
-                    Err(_) => return,
+                    Err(mpsc::RecvTimeoutError::Timeout) => continue,
+                    Err(mpsc::RecvTimeoutError::Disconnected) => return,
                 },
             };
             self.take_snapshot();
@@ -262,7 +274,8 @@ impl Engine {
         let id = self.next_id;
         self.next_id += 1;
         let episode = (!eval).then(|| EpisodeBuilder::new(&spec.obs));
-        self.sessions.insert(id, Session { eval, carry: None, awaiting_observe: false, episode });
+        let session = Session { eval, carry: None, awaiting_observe: false, episode, last_call: Instant::now() };
+        self.sessions.insert(id, session);
         self.stats.open_sessions.store(self.sessions.len() as u32, Ordering::SeqCst);
         Ok((id, spec))
     }
@@ -297,9 +310,46 @@ impl Engine {
     }
 
     fn close(&mut self, session: u64) -> Result<(), Error> {
-        self.sessions.remove(&session).ok_or_else(|| unknown(session))?;
+        self.end_session(session).ok_or_else(|| unknown(session))
+    }
+
+    /// Removes a session. An episode it left unfinished is stored as truncated, up to
+    /// its last complete transition.
+    fn end_session(&mut self, id: u64) -> Option<()> {
+        let session = self.sessions.remove(&id)?;
         self.stats.open_sessions.store(self.sessions.len() as u32, Ordering::SeqCst);
-        Ok(())
+        if let Some(partial) = session.episode.and_then(EpisodeBuilder::into_partial) {
+            tracing::debug!(session = id, steps = partial.len(), "stored a partial episode as truncated");
+            self.store(partial);
+        }
+        Some(())
+    }
+
+    /// Sessions no call has named for `act.session_idle_s` (their client is gone).
+    fn reap_idle(&mut self) {
+        self.last_reap = Instant::now();
+        let limit = self.cfg.act.session_idle_s;
+        if limit == 0 {
+            return;
+        }
+        let idle: Vec<u64> = self
+            .sessions
+            .iter()
+            .filter(|(_, s)| s.last_call.elapsed() >= Duration::from_secs(limit))
+            .map(|(id, _)| *id)
+            .collect();
+        for id in idle {
+            tracing::info!(session = id, "reclaiming a session idle for {limit} s");
+            self.end_session(id);
+            self.stats.sessions_reclaimed.fetch_add(1, Ordering::Relaxed);
+        }
+    }
+
+    fn store(&self, episode: Episode) {
+        let mut replay = self.replay.lock().expect("replay lock");
+        replay.add(episode);
+        self.stats.episodes_stored.store(replay.episodes_added(), Ordering::SeqCst);
+        self.stats.replay_steps.store(replay.steps(), Ordering::SeqCst);
     }
 
     fn act_merged(&mut self, items: Vec<(u64, RawObs)>, replies: Vec<(Reply<Vec<ActionOut>>, usize)>) {
@@ -359,8 +409,27 @@ impl Engine {
         Ok(())
     }
 
+    /// An episode at `replay.max_episode_steps` is stored now as a truncated chunk,
+    /// ending in the observation this Act brings; the session goes on, its model state
+    /// too, and its next chunk starts at that observation.
+    fn split_long_episodes(&mut self, items: &[(u64, RawObs)]) {
+        let (max, spec) = (self.cfg.replay.max_episode_steps, &self.acting.as_ref().expect("checked").spec);
+        let mut chunks = Vec::new();
+        for (id, raw) in items {
+            let Some(ep) = self.sessions.get_mut(id).and_then(|s| s.episode.as_mut()) else { continue };
+            if ep.len() >= max {
+                let full = std::mem::replace(ep, EpisodeBuilder::new(&spec.obs));
+                chunks.push(full.finish(raw.to_frames(), false, true));
+            }
+        }
+        for chunk in chunks {
+            self.store(chunk);
+        }
+    }
+
     fn act(&mut self, items: Vec<(u64, RawObs)>) -> Result<Vec<ActionOut>, Error> {
         self.check_act(&items)?;
+        self.split_long_episodes(&items);
         let acting = self.acting.as_ref().expect("checked");
         let spec = &acting.spec;
         let obs: Vec<Tensor> = items.iter().map(|(_, o)| obs_tensor(&spec.obs, o, self.device)).collect();
@@ -424,6 +493,7 @@ impl Engine {
                 prev_obs: o,
             });
             session.awaiting_observe = true;
+            session.last_call = Instant::now();
             if let Some(ep) = &mut session.episode {
                 ep.push_step(&raw.into_frames(), &action, &input_rows[i as usize * u..(i as usize + 1) * u]);
             }
@@ -467,9 +537,11 @@ impl Engine {
                 (None, false) => {}
             }
         }
+        let mut finished = Vec::new();
         for t in items {
             let s = self.sessions.get_mut(&t.session).expect("checked");
             s.awaiting_observe = false;
+            s.last_call = Instant::now();
             if !s.eval {
                 self.stats.steps_ingested.fetch_add(1, Ordering::SeqCst);
             }
@@ -481,19 +553,26 @@ impl Engine {
                 if let Some(ep) = s.episode.as_mut() {
                     let ep = std::mem::replace(ep, EpisodeBuilder::new(&spec.obs));
                     let final_obs = t.final_obs.expect("checked").into_frames();
-                    let episode = ep.finish(final_obs, t.terminated, t.truncated);
-                    let mut replay = self.replay.lock().expect("replay lock");
-                    replay.add(episode);
-                    self.stats.episodes_stored.store(replay.episodes_added(), Ordering::SeqCst);
-                    self.stats.replay_steps.store(replay.steps(), Ordering::SeqCst);
+                    finished.push(ep.finish(final_obs, t.terminated, t.truncated));
                 }
             }
+        }
+        for episode in finished {
+            self.store(episode);
         }
         Ok(Stats::get(&self.stats.steps_ingested))
     }
 }
 
 impl RawObs {
+    fn to_frames(&self) -> Frames {
+        if self.float.is_empty() {
+            Frames::U8(self.uint8.clone())
+        } else {
+            Frames::F32(self.float.clone())
+        }
+    }
+
     fn into_frames(self) -> Frames {
         if self.float.is_empty() {
             Frames::U8(self.uint8)

@@ -1,5 +1,6 @@
 //! ResWM agent server: a gRPC service that acts with, stores data for and trains a
 //! residual-action world model.
+pub mod auth;
 pub mod config;
 pub mod error;
 pub mod model;

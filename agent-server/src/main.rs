@@ -5,8 +5,10 @@ use std::sync::{Arc, Mutex};
 
 use anyhow::{bail, Context, Result};
 use clap::Parser;
+use tonic::service::interceptor::InterceptedService;
 use tonic::transport::Server;
 
+use agent_server::auth;
 use agent_server::config::Config;
 use agent_server::engine::Engine;
 use agent_server::learn::learner::Learner;
@@ -29,9 +31,19 @@ struct Args {
     #[arg(long, default_value = "127.0.0.1:50051")]
     addr: SocketAddr,
 
-    /// Listen on a non-loopback address. There is no authentication yet: only on trusted networks.
+    /// Listen on a non-loopback address. Needs a token (--token-file or $RESWM_TOKEN),
+    /// which every Agent call must then carry.
     #[arg(long)]
     allow_remote: bool,
+
+    /// File holding the shared token (at least 16 characters). Without it, $RESWM_TOKEN
+    /// is used where set. With a token, calls without it get UNAUTHENTICATED.
+    #[arg(long)]
+    token_file: Option<PathBuf>,
+
+    /// Largest request the server decodes, in bytes (bigger ones get OUT_OF_RANGE).
+    #[arg(long, default_value_t = 64 << 20)]
+    max_message_bytes: usize,
 
     /// Built-in presets: a model size (tiny for tests, cpu, paper), optionally followed
     /// by task presets (dmc-vision, dmc-proprio, atari), e.g. --preset cpu,dmc-proprio.
@@ -101,8 +113,18 @@ fn run() -> Result<()> {
         print!("{}", cfg.to_toml());
         return Ok(());
     }
-    if !args.addr.ip().is_loopback() && !args.allow_remote {
-        bail!("refusing to listen on {} (not loopback) without --allow-remote", args.addr);
+    let token = auth::load_token(args.token_file.as_deref())?;
+    if !args.addr.ip().is_loopback() {
+        if !args.allow_remote {
+            bail!("refusing to listen on {} (not loopback) without --allow-remote", args.addr);
+        }
+        if token.is_none() {
+            bail!(
+                "listening on {} needs a shared token: put it in a file named by --token-file, or in ${}",
+                args.addr,
+                auth::TOKEN_ENV
+            );
+        }
     }
     tracing::info!("config:\n{}", cfg.to_toml());
 
@@ -111,10 +133,16 @@ fn run() -> Result<()> {
         .enable_all()
         .build()
         .context("tokio runtime")?;
-    runtime.block_on(serve(args.addr, cfg, args.checkpoint_dir))
+    let limits = Limits { max_message_bytes: args.max_message_bytes, token };
+    runtime.block_on(serve(args.addr, cfg, args.checkpoint_dir, limits))
 }
 
-async fn serve(addr: SocketAddr, cfg: Config, checkpoint_dir: Option<PathBuf>) -> Result<()> {
+struct Limits {
+    max_message_bytes: usize,
+    token: Option<String>,
+}
+
+async fn serve(addr: SocketAddr, cfg: Config, checkpoint_dir: Option<PathBuf>, limits: Limits) -> Result<()> {
     let stats = Arc::new(Stats::default());
     let replay = Arc::new(Mutex::new(Replay::new(cfg.replay.capacity_steps)));
     let mailbox = Arc::new(Mutex::new(None));
@@ -144,8 +172,12 @@ async fn serve(addr: SocketAddr, cfg: Config, checkpoint_dir: Option<PathBuf>) -
     // Tests and scripts wait for this exact line.
     tracing::info!("listening on {local}");
     Server::builder()
+        // Health stays open to probes without the token; it tells only SERVING or not.
         .add_service(health_service)
-        .add_service(AgentServer::new(service).max_decoding_message_size(64 << 20))
+        .add_service(InterceptedService::new(
+            AgentServer::new(service).max_decoding_message_size(limits.max_message_bytes),
+            auth::CheckToken::new(limits.token),
+        ))
         .serve_with_incoming_shutdown(tokio_stream::wrappers::TcpListenerStream::new(listener), shutdown_signal())
         .await?;
     tracing::info!("shutting down: joining the trainer");

@@ -128,6 +128,7 @@ impl Agent for AgentService {
             config_toml: self.cfg.to_toml(),
             act_forward_passes: Stats::get(&s.act_forward_passes),
             act_items: Stats::get(&s.act_items),
+            sessions_reclaimed: Stats::get(&s.sessions_reclaimed),
         }))
     }
 

@@ -22,6 +22,8 @@ pub struct Stats {
     /// Acting forward passes, and the session steps they served (dynamic batching's effect).
     pub act_forward_passes: AtomicU64,
     pub act_items: AtomicU64,
+    /// Sessions closed because no call named them for `act.session_idle_s`.
+    pub sessions_reclaimed: AtomicU64,
     pub trainer: Mutex<TrainerStatus>,
     pub spec: Mutex<Option<EnvSpec>>,
 }

@@ -38,6 +38,25 @@ impl Frames {
         }
     }
 
+    /// Values held (bytes or floats).
+    pub fn len(&self) -> usize {
+        match self {
+            Frames::U8(v) => v.len(),
+            Frames::F32(v) => v.len(),
+        }
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    fn truncate(&mut self, values: usize) {
+        match self {
+            Frames::U8(v) => v.truncate(values),
+            Frames::F32(v) => v.truncate(values),
+        }
+    }
+
     fn shrink_to_fit(&mut self) {
         match self {
             Frames::U8(v) => v.shrink_to_fit(),
@@ -80,11 +99,13 @@ pub struct EpisodeBuilder {
     actions: Vec<f32>,
     inputs: Vec<f32>,
     rewards: Vec<f32>,
+    /// Observations pushed (one per Act).
+    steps: usize,
 }
 
 impl EpisodeBuilder {
     pub fn new(obs: &ObsSpec) -> Self {
-        EpisodeBuilder { obs: Frames::empty_for(obs), actions: vec![], inputs: vec![], rewards: vec![] }
+        EpisodeBuilder { obs: Frames::empty_for(obs), actions: vec![], inputs: vec![], rewards: vec![], steps: 0 }
     }
 
     /// `o_t` and what was chosen at it.
@@ -92,6 +113,7 @@ impl EpisodeBuilder {
         self.obs.extend(obs);
         self.actions.extend_from_slice(action);
         self.inputs.extend_from_slice(input);
+        self.steps += 1;
     }
 
     /// The reward that followed the last step.
@@ -99,6 +121,7 @@ impl EpisodeBuilder {
         self.rewards.push(reward);
     }
 
+    /// Complete transitions so far.
     pub fn len(&self) -> usize {
         self.rewards.len()
     }
@@ -107,10 +130,34 @@ impl EpisodeBuilder {
         self.rewards.is_empty()
     }
 
-    /// Appends the last observation. The buffers grew by doubling; shrinking them
-    /// keeps replay at its nominal bytes per step instead of up to twice that.
+    /// Appends the last observation `o_T` and stores nothing more.
     pub fn finish(mut self, final_obs: Frames, terminated: bool, truncated: bool) -> Episode {
         self.obs.extend(&final_obs);
+        self.seal(terminated, truncated)
+    }
+
+    /// An episode cut short (its client closed the session or vanished), as its complete
+    /// transitions, truncated; `None` without one. After an Act the action has no
+    /// outcome yet, so it goes; after an Observe the next observation never came, so
+    /// the last transition goes.
+    pub fn into_partial(mut self) -> Option<Episode> {
+        let (steps, r) = (self.steps, self.rewards.len());
+        let keep = if steps > r { r } else { r.saturating_sub(1) };
+        if keep == 0 {
+            return None;
+        }
+        let per_step = |n: usize| n / steps;
+        let (a, u, o) = (per_step(self.actions.len()), per_step(self.inputs.len()), per_step(self.obs.len()));
+        self.actions.truncate(keep * a);
+        self.inputs.truncate(keep * u);
+        self.rewards.truncate(keep);
+        self.obs.truncate((keep + 1) * o);
+        Some(self.seal(false, true))
+    }
+
+    /// The buffers grew by doubling; shrinking them keeps replay at its nominal bytes
+    /// per step instead of up to twice that.
+    fn seal(mut self, terminated: bool, truncated: bool) -> Episode {
         self.obs.shrink_to_fit();
         for v in [&mut self.actions, &mut self.inputs, &mut self.rewards] {
             v.shrink_to_fit();
@@ -348,6 +395,38 @@ mod tests {
             terminated,
             truncated: !terminated,
         }
+    }
+
+    /// Steps 0..n pushed as the engine does (obs [t, -t], a_t = u_t = t/100, r_t = t),
+    /// with `rewards` of them answered.
+    fn builder(n: usize, rewards: usize) -> EpisodeBuilder {
+        let mut b = EpisodeBuilder::new(&ObsSpec::Vector { dim: 2 });
+        for t in 0..n {
+            b.push_step(&Frames::F32(vec![t as f32, -(t as f32)]), &[t as f32 / 100.0], &[t as f32 / 100.0]);
+            if t < rewards {
+                b.push_reward(t as f32);
+            }
+        }
+        b
+    }
+
+    #[test]
+    fn a_finished_builder_is_the_episode() {
+        let b = builder(5, 5);
+        assert_eq!(b.len(), 5);
+        assert_eq!(b.finish(Frames::F32(vec![5.0, -5.0]), true, false), episode(5, true));
+    }
+
+    #[test]
+    fn a_partial_episode_keeps_its_complete_transitions() {
+        // After an Act (5 observations, 4 rewards): the unanswered action goes.
+        assert_eq!(builder(5, 4).into_partial(), Some(episode(4, false)));
+        // After an Observe (5 observations, 5 rewards): o_5 never came, so step 4 goes.
+        assert_eq!(builder(5, 5).into_partial(), Some(episode(4, false)));
+        // Nothing complete to keep.
+        assert_eq!(builder(1, 1).into_partial(), None);
+        assert_eq!(builder(1, 0).into_partial(), None);
+        assert_eq!(builder(0, 0).into_partial(), None);
     }
 
     #[test]

@@ -16,6 +16,7 @@ session id. ``agent.last`` holds what the server said about the last action:
 """
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from typing import Iterable, Sequence
 
@@ -99,8 +100,21 @@ class Session:
         self.client._stub.CloseSession(pb.CloseSessionRequest(session_id=self.id), timeout=self.client.timeout)
 
 
+class _Token(grpc.UnaryUnaryClientInterceptor):
+    """Adds ``authorization: Bearer <token>`` to every call."""
+
+    def __init__(self, token: str):
+        self.header = ("authorization", f"Bearer {token}")
+
+    def intercept_unary_unary(self, continuation, details, request):
+        details = details._replace(metadata=[*(details.metadata or ()), self.header])
+        return continuation(details, request)
+
+
 class AgentClient:
-    def __init__(self, target: str = "127.0.0.1:50051", timeout: float = 60.0):
+    """``token``: the server's shared token; ``None`` reads ``$RESWM_TOKEN``, ``""`` sends none."""
+
+    def __init__(self, target: str = "127.0.0.1:50051", timeout: float = 60.0, token: str | None = None):
         self.target = target
         self.timeout = timeout
         self._channel = grpc.insecure_channel(
@@ -110,6 +124,9 @@ class AgentClient:
                 ("grpc.max_receive_message_length", MAX_MESSAGE),
             ],
         )
+        token = os.environ.get("RESWM_TOKEN", "") if token is None else token
+        if token:
+            self._channel = grpc.intercept_channel(self._channel, _Token(token.strip()))
         self._stub = pb_grpc.AgentStub(self._channel)
         self._health = health_pb2_grpc.HealthStub(self._channel)
 
