@@ -1,5 +1,6 @@
 """Checkpoints over RPC and across restarts, against the real server."""
 import pathlib
+import time
 
 import grpc
 import numpy as np
@@ -7,6 +8,7 @@ import pytest
 
 import reswm_envs
 from reswm_client import AgentClient
+from reswm_client._proto import agent_pb2 as pb
 
 from helpers import run_episode, wait_for_gradient_steps
 
@@ -93,3 +95,73 @@ def test_a_checkpoint_of_another_model_is_refused_at_start(server_factory, tmp_p
     server.stop()
     with pytest.raises(RuntimeError, match="model config differs"):
         server_factory(args=["--checkpoint-dir", str(ckpt), "--set", "model.deter=48"])
+
+
+def _latest_meta(ckpt):
+    import tomllib
+    name = (ckpt / "latest").read_text().strip()
+    return name, tomllib.loads((ckpt / name / "meta.toml").read_text())["counters"]
+
+
+def test_kill_9_during_training_resumes_from_the_last_checkpoint(server_factory, tmp_path):
+    ckpt = tmp_path / "ckpt"
+    args = ["--checkpoint-dir", str(ckpt), "--set", "train.checkpoint_every=5"]
+    server = server_factory(args=args)
+    with AgentClient(server.address) as c:
+        train_a_little(c, min_gradient_steps=12)
+        st = c.status()
+        assert st.trainer_state == pb.TRAINING
+    server.proc.kill()  # SIGKILL mid-training: no final checkpoint, maybe a half-written one
+    server.proc.wait()
+    name, counters = _latest_meta(ckpt)
+    assert counters["gradient_steps"] >= 10 and counters["gradient_steps"] % 5 == 0
+    # `latest` only ever names a complete folder; temporaries are never picked.
+    assert {"weights.ot", "optim.ot", "meta.toml", "config.toml"} <= {p.name for p in (ckpt / name).iterdir()}
+    traces = []
+    for _ in range(2):
+        again = server_factory(args=args)  # replay is empty after a restart: no training
+        with AgentClient(again.address) as c:
+            s = c.status()
+            assert s.gradient_steps == counters["gradient_steps"]
+            assert s.model_version == counters["model_version"]
+            assert s.steps_ingested == counters["steps_ingested"]
+            env = reswm_envs.make("dmc/cartpole-swingup", obs_type="state")
+            traces.append(eval_actions(c, env))
+        again.proc.kill()
+        again.proc.wait()
+        assert _latest_meta(ckpt)[0] == name  # nothing trained, nothing written
+    np.testing.assert_array_equal(traces[0], traces[1])
+
+
+def test_a_failing_trainer_leaves_the_last_good_checkpoint(server_factory, tmp_path):
+    ckpt = tmp_path / "ckpt"
+    healthy = server_factory(args=["--checkpoint-dir", str(ckpt)])
+    with AgentClient(healthy.address) as c:
+        train_a_little(c)
+    healthy.stop()  # the good checkpoint
+    name, counters = _latest_meta(ckpt)
+    # Resumed with lr 1e30 (not part of the model, so the checkpoint loads): the first
+    # update blows the weights up and the trainer fails within its first steps.
+    server = server_factory(args=["--checkpoint-dir", str(ckpt), "--set", "train.checkpoint_every=1",
+                                  "--set", "train.lr_model=1e30", "--set", "train.prefill_steps=16"])
+    with AgentClient(server.address) as c:
+        env = reswm_envs.make("dmc/cartpole-swingup", obs_type="state")
+        agent = c.open_session(env.observation_space, env.action_space)
+        run_episode(agent, env, seed=0, max_steps=40)
+        deadline = time.monotonic() + 30
+        while c.status().trainer_state != pb.FAILED and time.monotonic() < deadline:
+            time.sleep(0.05)
+        st = c.status()
+        assert st.trainer_state == pb.FAILED and "not finite" in st.trainer_message
+        with pytest.raises(grpc.RpcError) as err:
+            c.save_checkpoint()
+        assert err.value.code() == grpc.StatusCode.FAILED_PRECONDITION
+        assert "the trainer failed" in err.value.details()
+    assert server.stop() == 0  # SIGTERM after the failure: a clean exit
+    # The failing step is neither counted nor saved, the exit wrote nothing, and the good
+    # checkpoint is still the latest and still loads.
+    assert st.gradient_steps == counters["gradient_steps"]
+    assert _latest_meta(ckpt)[0] == name
+    again = server_factory(args=["--checkpoint-dir", str(ckpt)])
+    with AgentClient(again.address) as c:
+        assert c.status().gradient_steps == counters["gradient_steps"]

@@ -26,6 +26,20 @@ impl AgentService {
     }
 }
 
+impl AgentService {
+    /// Checkpoint calls need the trainer thread; once it has failed, say so and why.
+    fn trainer_alive(&self) -> Result<(), Error> {
+        let t = self.stats.trainer();
+        if t.state == pb::TrainerState::Failed {
+            return Err(Error::precondition(format!(
+                "the trainer failed ({}); the checkpoints written before it stay as they are",
+                t.message
+            )));
+        }
+        Ok(())
+    }
+}
+
 fn raw_obs(obs: Option<pb::Observation>, what: &str) -> Result<RawObs, Error> {
     let obs = obs.ok_or_else(|| Error::invalid(format!("{what} is missing")))?;
     if !obs.uint8_data.is_empty() && !obs.float_data.is_empty() {
@@ -136,6 +150,7 @@ impl Agent for AgentService {
         &self,
         _: Request<pb::SaveCheckpointRequest>,
     ) -> Result<Response<pb::SaveCheckpointReply>, Status> {
+        self.trainer_alive()?;
         let (path, gradient_steps) = self.trainer.call(|reply| TrainerRequest::Save { reply }).await?;
         Ok(Response::new(pb::SaveCheckpointReply { path: path.display().to_string(), gradient_steps }))
     }
@@ -156,6 +171,7 @@ impl Agent for AgentService {
         if !path.join("meta.toml").is_file() {
             return Err(Status::not_found(format!("{} is not a checkpoint folder", path.display())));
         }
+        self.trainer_alive()?;
         let model_version = self.trainer.call(|reply| TrainerRequest::Load { path, reply }).await?;
         Ok(Response::new(pb::LoadCheckpointReply { model_version }))
     }

@@ -99,6 +99,12 @@ impl Learner {
     /// Writes a checkpoint into `dir/ckpt-<gradient steps>` atomically (a temporary
     /// folder, renamed when complete), then points `dir/latest` at it.
     pub fn save(&self, dir: &Path, counters: &Counters) -> Result<PathBuf> {
+        // A blown-up model must never replace the last good checkpoint.
+        for (name, t) in self.vs.variables() {
+            if !bool::try_from(t.isfinite().all())? {
+                bail!("refusing to checkpoint: weight {name} has non-finite values");
+            }
+        }
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         let name = format!("ckpt-{:09}", counters.gradient_steps);
         let tmp = dir.join(format!(".tmp-{name}-{}", std::process::id()));
@@ -443,6 +449,11 @@ pub(crate) mod tests {
         other.model.deter += 1;
         let err = Learner::load(&path, &other).err().expect("refused");
         assert!(format!("{err:#}").contains("model config differs"), "{err:#}");
+        // Non-finite weights are never written.
+        tch::no_grad(|| learner.vs.variables().values().next().unwrap().get(0).fill_(f64::NAN));
+        let err = learner.save(&dir, &Counters::default()).err().expect("refused");
+        assert!(format!("{err:#}").contains("non-finite"), "{err:#}");
+        assert_eq!(Learner::latest(&dir).unwrap(), Some(path.clone()));
         // What the convolutions compute in is not part of the weights: that loads.
         let mut other = cfg.clone();
         other.model.conv_dtype = match cfg.model.conv_dtype {
