@@ -2,7 +2,7 @@
 //! runs, then the program checks that nothing was lost or reordered and reports Act
 //! latency under that load.
 //!
-//!   cargo run --release --bin load-test -- [--clients 32] [--steps 300] [--preset cpu]
+//!   cargo run --release --bin load-test -- [--clients 32] [--steps 1000] [--preset cpu]
 //!
 //! Each client's observation is [client, episode, t, 0.5], so every stored episode can
 //! be checked: one client and episode throughout, t = 0, 1, ..., len in order, and the
@@ -84,9 +84,9 @@ async fn client(addr: String, k: usize, steps: usize) -> Result<Sent> {
 #[tokio::main(flavor = "multi_thread", worker_threads = 2)]
 async fn main() -> Result<()> {
     let n: usize = arg("--clients", "32").parse()?;
-    let steps: usize = arg("--steps", "300").parse()?;
+    let steps: usize = arg("--steps", "1000").parse()?;
     let preset = arg("--preset", "cpu");
-    let cfg = Config::load(&preset, None, &["train.prefill_steps=500".into()])?;
+    let cfg = Config::load(&preset, None, &["train.prefill_steps=200".into()])?;
     tch::set_num_threads(1);
     let stats = Arc::new(Stats::default());
     let replay = Arc::new(Mutex::new(Replay::new(cfg.replay.capacity_steps)));
