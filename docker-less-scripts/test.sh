@@ -9,5 +9,7 @@ echo "== cargo run -p agent-server -- --help (the README's entry point)"
 cargo run --release --quiet -p agent-server -- --help > /dev/null
 echo "== cargo test"
 cargo test -p agent-server --release
+echo "== load-test (8 clients, tiny): counts and episode order under concurrency"
+cargo run --release --quiet -p agent-server --bin load-test -- --clients 8 --steps 300 --preset tiny
 echo "== pytest"
 .venv/bin/python -m pytest tests "$@"
