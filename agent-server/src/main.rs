@@ -178,7 +178,7 @@ async fn serve(addr: SocketAddr, cfg: Config, checkpoint_dir: Option<PathBuf>, l
             AgentServer::new(service).max_decoding_message_size(limits.max_message_bytes),
             auth::CheckToken::new(limits.token),
         ))
-        .serve_with_incoming_shutdown(tokio_stream::wrappers::TcpListenerStream::new(listener), shutdown_signal())
+        .serve_with_incoming_shutdown(incoming(listener), shutdown_signal())
         .await?;
     tracing::info!("shutting down: joining the trainer");
     // The service (and with it the engine's last handle) is gone once serve returns.
@@ -207,6 +207,12 @@ async fn report_health(health: tonic_health::server::HealthReporter, stats: Arc<
             last = Some(status);
         }
     }
+}
+
+/// Accepted connections with TCP_NODELAY: without it, a reply's small second write
+/// waits for the client's delayed ACK, about 40 ms on Linux, in ~1% of calls.
+fn incoming(listener: tokio::net::TcpListener) -> tonic::transport::server::TcpIncoming {
+    tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true))
 }
 
 async fn shutdown_signal() {

@@ -2,7 +2,7 @@
 //! gRPC or the engine: the floor under `Act`'s latency. No autograd, `act.threads`
 //! intra-op threads, as the acting thread runs it.
 //!
-//!   cargo run --release --bin bench-act -- [--preset cpu] [--iters 300]
+//!   cargo run --release --bin bench-act -- [--preset cpu] [--iters 300] [--set key=value ...]
 use std::time::Instant;
 
 use agent_server::config::Config;
@@ -25,10 +25,14 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
 fn main() -> anyhow::Result<()> {
     let preset = arg("--preset", "cpu");
     let iters: usize = arg("--iters", "300").parse()?;
-    let cfg = Config::load(&preset, None, &[])?;
+    let sets: Vec<String> = {
+        let a: Vec<String> = std::env::args().collect();
+        a.windows(2).filter(|w| w[0] == "--set").map(|w| w[1].clone()).collect()
+    };
+    let cfg = Config::load(&preset, None, &sets)?;
     tch::set_num_threads(cfg.act.threads);
-    println!("| preset | obs | sessions per pass | p50 ms | p99 ms | µs per session (p50) |");
-    println!("|---|---|---:|---:|---:|---:|");
+    println!("| preset | obs | conv dtype | sessions per pass | p50 ms | p99 ms | µs per session (p50) |");
+    println!("|---|---|---|---:|---:|---:|---:|");
     for (label, obs) in [
         ("pixels 64x64x3", ObsSpec::Pixels { height: 64, width: 64, channels: 3 }),
         ("vector 5", ObsSpec::Vector { dim: 5 }),
@@ -68,7 +72,8 @@ fn main() -> anyhow::Result<()> {
             times.sort_by(f64::total_cmp);
             let p50 = percentile(&times, 0.5);
             println!(
-                "| {preset} | {label} | {b} | {p50:.3} | {:.3} | {:.0} |",
+                "| {preset} | {label} | {:?} | {b} | {p50:.3} | {:.3} | {:.0} |",
+                cfg.model.conv_dtype.kind(),
                 percentile(&times, 0.99),
                 p50 * 1e3 / b as f64
             );

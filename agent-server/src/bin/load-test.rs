@@ -18,6 +18,7 @@ use agent_server::pb::{self, agent_client::AgentClient, agent_server::AgentServe
 use agent_server::service::AgentService;
 use agent_server::stats::Stats;
 use anyhow::{bail, ensure, Result};
+use tonic::transport::server::TcpIncoming;
 
 fn arg(name: &str, default: &str) -> String {
     let a: Vec<String> = std::env::args().collect();
@@ -100,7 +101,7 @@ async fn main() -> Result<()> {
     let server = tokio::spawn(
         tonic::transport::Server::builder()
             .add_service(AgentServer::new(svc))
-            .serve_with_incoming_shutdown(tokio_stream::wrappers::TcpListenerStream::new(listener), async {
+            .serve_with_incoming_shutdown(TcpIncoming::from(listener).with_nodelay(Some(true)), async {
                 stopped.await.ok();
             }),
     );
