@@ -4,6 +4,7 @@
 //!
 //!   cargo run --release --bin bench-train -- [--presets "tiny cpu dv3-small dv3-default"]
 //!       [--obs pixels,vector] [--steps 5] [--threads 2] [--set key=value ...]
+//!   cargo run --release --bin bench-train -- --wm-parts cpu/pixels   # seconds of fwd+bwd per world-model part
 //!
 //! Besides the presets, `dv3-small` and `dv3-default` are the sizes of the DreamerV3
 //! reference figures in issue 6 (laid over `cpu`): deter 200 / 512, MLP units 200 / 512,
@@ -79,6 +80,55 @@ fn peak_rss() -> u64 {
         .map_or(0, |kb| kb * 1024)
 }
 
+/// Forward + backward of each part of the world model alone, on one batch: the
+/// profile behind the phase table (`--wm-parts preset/obs`).
+fn wm_parts(name: &str, obs: &str, steps: usize, sets: &[String]) -> anyhow::Result<()> {
+    use agent_server::model::nets::preprocess;
+    use tch::{Kind, Tensor};
+    let cfg = config(name, sets)?;
+    tch::set_num_threads(arg("--threads", "2").parse()?);
+    let spec = EnvSpec { obs: obs_spec(obs), action: ActionSpace::Box { low: vec![-1.0], high: vec![1.0] } };
+    let (b, l) = (cfg.train.batch_size as usize, cfg.train.seq_len as usize);
+    let mut rng = Rng::new(0);
+    let eps: Vec<_> = (0..b).map(|_| (Arc::new(episode(&spec, l, &mut rng)), 0)).collect();
+    let batch = assemble(&eps, l, &spec, cfg.device());
+    tch::manual_seed(0);
+    let learner = Learner::new(&cfg, &spec, None);
+    let m = &learner.model;
+    let n = (b * l) as i64;
+    let flat = |t: &Tensor| {
+        let mut s = vec![n];
+        s.extend_from_slice(&t.size()[2..]);
+        preprocess(&t.reshape(s.as_slice()), &spec.obs)
+    };
+    let (o, p) = (flat(&batch.obs), flat(&batch.prev_obs));
+    let feat_dim = cfg.model.deter + cfg.model.stoch;
+    let feat = Tensor::randn([n, feat_dim], (Kind::Float, cfg.device())).set_requires_grad(true);
+    let time = |f: &dyn Fn() -> Tensor| {
+        f().sum(Kind::Float).backward(); // warm-up
+        let start = Instant::now();
+        for _ in 0..steps {
+            f().sum(Kind::Float).backward();
+        }
+        start.elapsed().as_secs_f64() / steps as f64
+    };
+    let odl = time(&|| m.odl.forward(&o, &p));
+    let decoder = time(&|| m.decode(&feat));
+    let embed = m.odl.forward(&o, &p).detach().view([b as i64, l as i64, -1]);
+    let rssm = time(&|| {
+        let mut state = m.rssm.initial(b as i64, cfg.device());
+        let mut out = Vec::new();
+        for t in 0..l as i64 {
+            let prior = m.rssm.img_step(&state, &batch.prev_input.select(1, t), true);
+            state = m.rssm.obs_step(&prior, &embed.select(1, t), true);
+            out.push(state.feat());
+        }
+        Tensor::stack(&out, 0)
+    });
+    println!("| {name} | {obs} | {:?} | {n} | {odl:.3} | {decoder:.3} | {rssm:.3} |", cfg.model.conv_dtype.kind());
+    Ok(())
+}
+
 /// One row, in this process: a warm-up step, then `steps` timed ones.
 fn child(name: &str, obs: &str, steps: usize, sets: &[String]) -> anyhow::Result<()> {
     let cfg = config(name, sets)?;
@@ -123,6 +173,14 @@ fn child(name: &str, obs: &str, steps: usize, sets: &[String]) -> anyhow::Result
 fn main() -> anyhow::Result<()> {
     let steps: usize = arg("--steps", "5").parse()?;
     let sets = all("--set");
+    if let Some(one) = all("--wm-parts").first() {
+        let (name, obs) = one.split_once('/').expect("--wm-parts preset/obs");
+        if !args().iter().any(|a| a == "--no-header") {
+            println!("| preset | obs | conv dtype | frames | ODL (f and f') | decoder | RSSM loop over the window |");
+            println!("|---|---|---|---:|---:|---:|---:|");
+        }
+        return wm_parts(name, obs, steps, &sets);
+    }
     if let Some(one) = all("--child").first() {
         let (name, obs) = one.split_once('/').expect("--child preset/obs");
         return child(name, obs, steps, &sets);

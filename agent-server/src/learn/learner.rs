@@ -319,6 +319,55 @@ pub(crate) mod tests {
         assert!(after * 3.0 < before, "world-model loss {before} -> {after}");
     }
 
+    /// With bfloat16 convolutions (`conv_dtype = "auto"` resolves to them on bf16 CPUs),
+    /// the pixel reconstruction still learns: frames are a fixed pattern scaled by a
+    /// hidden state that follows the actions.
+    #[test]
+    fn pixel_reconstruction_falls_with_bf16_convolutions() {
+        let _rng = crate::torch_rng_lock();
+        tch::set_num_threads(1);
+        tch::manual_seed(0);
+        let spec = EnvSpec {
+            obs: ObsSpec::Pixels { height: 16, width: 16, channels: 3 },
+            action: ActionSpace::Box { low: vec![-1.0], high: vec![1.0] },
+        };
+        let mut cfg = tiny();
+        cfg.model.conv_dtype = crate::config::ConvDtype::Bfloat16;
+        let mut rng = super::super::replay::Rng::new(3);
+        let pattern: Vec<f32> = (0..16 * 16 * 3).map(|_| rng.below(256) as f32).collect();
+        let episodes: Vec<_> = (0..4)
+            .map(|_| {
+                let (mut x, mut obs, mut actions) = (0.5f32, vec![], vec![]);
+                for t in 0..=8 {
+                    obs.extend(pattern.iter().map(|p| (p * x) as u8));
+                    if t < 8 {
+                        let a = rng.below(2000) as f32 / 1000.0 - 1.0;
+                        actions.push(a);
+                        x = (0.8 * x + 0.2 * (a + 1.0) / 2.0).clamp(0.0, 1.0);
+                    }
+                }
+                let ep = Episode {
+                    obs: Frames::U8(obs),
+                    inputs: actions.clone(),
+                    actions,
+                    rewards: vec![0.0; 8],
+                    terminated: false,
+                    truncated: true,
+                };
+                (std::sync::Arc::new(ep), 0)
+            })
+            .collect();
+        let batch = assemble(&episodes, 8, &spec, Device::Cpu);
+        let mut learner = Learner::new(&cfg, &spec, None);
+        let recon = |terms: BTreeMap<String, f64>| terms["wm/recon"];
+        let before = recon(learner.train_step(&batch).unwrap());
+        let mut after = before;
+        for _ in 0..60 {
+            after = recon(learner.train_step(&batch).unwrap());
+        }
+        assert!(after * 3.0 < before, "reconstruction {before} -> {after}");
+    }
+
     #[test]
     fn actor_gradient_flows_through_the_dynamics_and_not_into_the_world_model() {
         let _rng = crate::torch_rng_lock();

@@ -49,15 +49,17 @@ pub struct ConvEncoder {
 const STRIDE: i64 = 2;
 const PADDING: i64 = 1;
 
-/// A convolution computed in `dtype` (weights stay float32, as autocast does);
-/// the result is float32 again for the LayerNorm after it. With bfloat16, oneDNN
-/// runs the convolutions on the CPU's bf16 units (AMX / AVX512-BF16).
+/// A convolution computed in `dtype` (weights stay float32 and are cast per call, as
+/// autocast does). Activations stay in `dtype` through the LayerNorms (whose statistics
+/// libtorch accumulates in float32) up to the network's output, which is float32: a cast
+/// per layer would cost as much memory traffic as it saves. With bfloat16, oneDNN runs the
+/// convolutions on the CPU's bf16 units (AMX / AVX512-BF16).
 fn conv(x: &Tensor, c: &nn::Conv2D, dtype: Kind) -> Tensor {
     if dtype == Kind::Float {
         return x.apply(c);
     }
     let (w, b) = (c.ws.to_kind(dtype), c.bs.as_ref().map(|b| b.to_kind(dtype)));
-    x.to_kind(dtype).conv2d(&w, b.as_ref(), [STRIDE; 2], [PADDING; 2], [1, 1], 1).to_kind(Kind::Float)
+    x.to_kind(dtype).conv2d(&w, b.as_ref(), [STRIDE; 2], [PADDING; 2], [1, 1], 1)
 }
 
 fn deconv(x: &Tensor, c: &nn::ConvTranspose2D, dtype: Kind) -> Tensor {
@@ -67,7 +69,6 @@ fn deconv(x: &Tensor, c: &nn::ConvTranspose2D, dtype: Kind) -> Tensor {
     let (w, b) = (c.ws.to_kind(dtype), c.bs.as_ref().map(|b| b.to_kind(dtype)));
     x.to_kind(dtype)
         .conv_transpose2d(&w, b.as_ref(), [STRIDE; 2], [PADDING; 2], [0, 0], 1, [1, 1])
-        .to_kind(Kind::Float)
 }
 
 /// Channel-wise LayerNorm over NCHW, through NHWC.
@@ -98,7 +99,7 @@ impl Module for ConvEncoder {
         for (conv, ln) in &self.convs {
             x = channel_norm(self::conv(&x, conv, self.dtype), ln).silu();
         }
-        x.flatten(1, -1)
+        x.flatten(1, -1).to_kind(Kind::Float)
     }
 }
 
@@ -142,7 +143,7 @@ impl Module for ConvDecoder {
                 x = channel_norm(x, ln).silu();
             }
         }
-        x
+        x.to_kind(Kind::Float)
     }
 }
 
