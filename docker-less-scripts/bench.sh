@@ -37,4 +37,8 @@ out=docker-less-scripts/results/bench/bench.md
     echo "## Replay (bench-replay)"
     echo
     "$bin/bench-replay"
+    echo
+    echo "## Load test: 32 Rust clients, vector observations, trainer running (load-test)"
+    echo
+    "$bin/load-test" --clients 32 --preset cpu
 } | tee "$out"
