@@ -15,7 +15,7 @@ use std::time::Instant;
 
 use agent_server::config::Config;
 use agent_server::learn::learner::Learner;
-use agent_server::learn::replay::{assemble, Episode, Frames, Rng};
+use agent_server::learn::replay::{assemble, Batch, Episode, Frames, Rng};
 use agent_server::spec::{ActionSpace, EnvSpec, ObsSpec};
 
 fn args() -> Vec<String> {
@@ -80,11 +80,8 @@ fn peak_rss() -> u64 {
         .map_or(0, |kb| kb * 1024)
 }
 
-/// Forward + backward of each part of the world model alone, on one batch: the
-/// profile behind the phase table (`--wm-parts preset/obs`).
-fn wm_parts(name: &str, obs: &str, steps: usize, sets: &[String]) -> anyhow::Result<()> {
-    use agent_server::model::nets::preprocess;
-    use tch::{Kind, Tensor};
+/// The config, a spec, one batch of random episodes and a fresh learner, seeded.
+fn setup(name: &str, obs: &str, sets: &[String]) -> anyhow::Result<(Config, EnvSpec, Batch, Learner)> {
     let cfg = config(name, sets)?;
     tch::set_num_threads(arg("--threads", "2").parse()?);
     let spec = EnvSpec { obs: obs_spec(obs), action: ActionSpace::Box { low: vec![-1.0], high: vec![1.0] } };
@@ -94,6 +91,16 @@ fn wm_parts(name: &str, obs: &str, steps: usize, sets: &[String]) -> anyhow::Res
     let batch = assemble(&eps, l, &spec, cfg.device());
     tch::manual_seed(0);
     let learner = Learner::new(&cfg, &spec, None);
+    Ok((cfg, spec, batch, learner))
+}
+
+/// Forward + backward of each part of the world model alone, on one batch: the
+/// profile behind the phase table (`--wm-parts preset/obs`).
+fn wm_parts(name: &str, obs: &str, steps: usize, sets: &[String]) -> anyhow::Result<()> {
+    use agent_server::model::nets::preprocess;
+    use tch::{Kind, Tensor};
+    let (cfg, spec, batch, learner) = setup(name, obs, sets)?;
+    let (b, l) = (cfg.train.batch_size as usize, cfg.train.seq_len as usize);
     let m = &learner.model;
     let n = (b * l) as i64;
     let flat = |t: &Tensor| {
@@ -131,15 +138,8 @@ fn wm_parts(name: &str, obs: &str, steps: usize, sets: &[String]) -> anyhow::Res
 
 /// One row, in this process: a warm-up step, then `steps` timed ones.
 fn child(name: &str, obs: &str, steps: usize, sets: &[String]) -> anyhow::Result<()> {
-    let cfg = config(name, sets)?;
-    tch::set_num_threads(arg("--threads", "2").parse()?);
-    let spec = EnvSpec { obs: obs_spec(obs), action: ActionSpace::Box { low: vec![-1.0], high: vec![1.0] } };
+    let (cfg, spec, batch, mut learner) = setup(name, obs, sets)?;
     let (b, l) = (cfg.train.batch_size as usize, cfg.train.seq_len as usize);
-    let mut rng = Rng::new(0);
-    let eps: Vec<_> = (0..b).map(|_| (Arc::new(episode(&spec, l, &mut rng)), 0)).collect();
-    let batch = assemble(&eps, l, &spec, cfg.device());
-    tch::manual_seed(0);
-    let mut learner = Learner::new(&cfg, &spec, None);
     learner.train_step(&batch)?; // warm-up
     let start = Instant::now();
     let mut phases: BTreeMap<String, f64> = Default::default();
