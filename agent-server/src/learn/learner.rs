@@ -499,7 +499,7 @@ pub(crate) mod tests {
         let err = Learner::load(&path, &other).err().expect("refused");
         assert!(format!("{err:#}").contains("model config differs"), "{err:#}");
         // Non-finite weights are never written.
-        tch::no_grad(|| learner.vs.variables().values().next().unwrap().get(0).fill_(f64::NAN));
+        let _ = tch::no_grad(|| learner.vs.variables().values().next().unwrap().get(0).fill_(f64::NAN));
         let err = learner.save(&dir, &Counters::default()).err().expect("refused");
         assert!(format!("{err:#}").contains("non-finite"), "{err:#}");
         assert_eq!(Learner::latest(&dir).unwrap(), Some(path.clone()));
