@@ -34,7 +34,8 @@ def test_with_a_token_every_agent_call_needs_it(server_factory, monkeypatch):
 
 
 def _start(args, env):
-    """Runs the binary until it listens or exits; returns (exit code or None, stderr so far)."""
+    """Runs the binary until it listens (then SIGTERMs it) or exits; returns (exit code, or
+    None if it listened and then stopped cleanly, and its stderr)."""
     proc = subprocess.Popen([str(default_binary()), "--preset", "tiny", *args], stderr=subprocess.PIPE,
                             text=True, env=env)
     lines = []
@@ -42,9 +43,10 @@ def _start(args, env):
         lines.append(line)
         if "listening on" in line and "error" not in line:
             proc.terminate()
-            proc.wait(15)
+            lines.extend(proc.stderr)  # keep draining until it exits
+            assert proc.wait(30) == 0, "".join(lines)
             return None, "".join(lines)
-    return proc.wait(15), "".join(lines)
+    return proc.wait(30), "".join(lines)
 
 
 def test_a_remote_address_needs_the_flag_and_a_token(tmp_path, monkeypatch):

@@ -167,6 +167,10 @@ async fn serve(addr: SocketAddr, cfg: Config, checkpoint_dir: Option<PathBuf>, l
     let (health, health_service) = tonic_health::server::health_reporter();
     tokio::spawn(report_health(health, stats));
 
+    // Handlers first: a supervisor may send SIGTERM as soon as it reads "listening on",
+    // and a signal that arrives before tokio has a listener for it would be lost (or kill
+    // the process without its final checkpoint).
+    let shutdown = shutdown_signal()?;
     let listener = tokio::net::TcpListener::bind(addr).await.with_context(|| format!("binding {addr}"))?;
     let local = listener.local_addr()?;
     // Tests and scripts wait for this exact line.
@@ -178,7 +182,7 @@ async fn serve(addr: SocketAddr, cfg: Config, checkpoint_dir: Option<PathBuf>, l
             AgentServer::new(service).max_decoding_message_size(limits.max_message_bytes),
             auth::CheckToken::new(limits.token),
         ))
-        .serve_with_incoming_shutdown(incoming(listener), shutdown_signal())
+        .serve_with_incoming_shutdown(incoming(listener), shutdown)
         .await?;
     tracing::info!("shutting down: joining the trainer");
     // The service (and with it the engine's last handle) is gone once serve returns.
@@ -215,11 +219,15 @@ fn incoming(listener: tokio::net::TcpListener) -> tonic::transport::server::TcpI
     tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true))
 }
 
-async fn shutdown_signal() {
+/// Resolves at SIGTERM or SIGINT; both are registered before this returns.
+fn shutdown_signal() -> Result<impl std::future::Future<Output = ()>> {
     use tokio::signal::unix::{signal, SignalKind};
-    let mut term = signal(SignalKind::terminate()).expect("SIGTERM handler");
-    tokio::select! {
-        _ = term.recv() => tracing::info!("SIGTERM"),
-        _ = tokio::signal::ctrl_c() => tracing::info!("SIGINT"),
-    }
+    let mut term = signal(SignalKind::terminate()).context("SIGTERM handler")?;
+    let mut int = signal(SignalKind::interrupt()).context("SIGINT handler")?;
+    Ok(async move {
+        tokio::select! {
+            _ = term.recv() => tracing::info!("SIGTERM"),
+            _ = int.recv() => tracing::info!("SIGINT"),
+        }
+    })
 }
