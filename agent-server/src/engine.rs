@@ -208,8 +208,8 @@ impl Engine {
         rx: &mpsc::Receiver<Command>,
         pending: &mut Option<Command>,
     ) -> (Vec<(u64, RawObs)>, Vec<(Reply<Vec<ActionOut>>, usize)>) {
-        let window = std::time::Duration::from_micros(self.cfg.act.batch_window_us);
-        let deadline = std::time::Instant::now() + window;
+        let window = Duration::from_micros(self.cfg.act.batch_window_us);
+        let deadline = Instant::now() + window;
         let max = self.cfg.act.max_batch;
         let mut replies = vec![(reply, items.len())];
         let mut seen: HashSet<u64> = items.iter().map(|(s, _)| *s).collect();
@@ -218,7 +218,7 @@ impl Engine {
                 Ok(c) => c,
                 Err(_) if !self.others_may_act(&seen) => break,
                 Err(_) => {
-                    let left = deadline.saturating_duration_since(std::time::Instant::now());
+                    let left = deadline.saturating_duration_since(Instant::now());
                     match rx.recv_timeout(left) {
                         Ok(c) => c,
                         Err(_) => break,
