@@ -1,7 +1,8 @@
 //! The acting engine: one OS thread that owns the acting model, every session's
 //! state and the episodes being assembled. Handlers talk to it over a channel,
 //! so no tensor is ever shared between threads and no lock guards a session.
-//! Consecutive `Act` calls of different sessions share one forward pass.
+//! `Act` calls of different sessions share one forward pass (dynamic batching, `gather`);
+//! sessions nobody calls are reclaimed, their partial episodes kept (`reap_idle`).
 use std::collections::{HashMap, HashSet};
 use std::sync::atomic::Ordering;
 use std::sync::mpsc;
