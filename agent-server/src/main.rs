@@ -1,7 +1,7 @@
 //! `agent-server`: serves one ResWM agent over gRPC.
 use std::net::SocketAddr;
 use std::path::PathBuf;
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 
 use anyhow::{bail, Context, Result};
 use clap::Parser;
@@ -10,10 +10,7 @@ use tonic::transport::Server;
 
 use agent_server::auth;
 use agent_server::config::Config;
-use agent_server::engine::Engine;
 use agent_server::learn::learner::Learner;
-use agent_server::learn::replay::Replay;
-use agent_server::learn::trainer::Trainer;
 use agent_server::pb::agent_server::AgentServer;
 use agent_server::pb::TrainerState;
 use agent_server::service::AgentService;
@@ -144,8 +141,6 @@ struct Limits {
 
 async fn serve(addr: SocketAddr, cfg: Config, checkpoint_dir: Option<PathBuf>, limits: Limits) -> Result<()> {
     let stats = Arc::new(Stats::default());
-    let replay = Arc::new(Mutex::new(Replay::new(cfg.replay.capacity_steps)));
-    let mailbox = Arc::new(Mutex::new(None));
     let resumed = match checkpoint_dir.as_deref().map(Learner::latest).transpose()?.flatten() {
         Some(path) => {
             let (learner, counters) =
@@ -156,14 +151,7 @@ async fn serve(addr: SocketAddr, cfg: Config, checkpoint_dir: Option<PathBuf>, l
         }
         None => None,
     };
-    let acting_start = resumed
-        .as_ref()
-        .map(|(l, c)| (l.spec.clone(), l.snapshot(c.model_version)));
-    let (trainer, trainer_handle) =
-        Trainer::spawn(cfg.clone(), checkpoint_dir, resumed, replay.clone(), stats.clone(), mailbox.clone());
-    let (engine, acting_thread) =
-        Engine::spawn(cfg.clone(), replay, stats.clone(), mailbox, trainer_handle.clone(), acting_start);
-    let service = AgentService::new(engine, trainer_handle, stats.clone(), cfg.clone());
+    let (service, running) = AgentService::start(&cfg, stats.clone(), checkpoint_dir, resumed);
     let (health, health_service) = tonic_health::server::health_reporter();
     tokio::spawn(report_health(health, stats));
 
@@ -186,8 +174,7 @@ async fn serve(addr: SocketAddr, cfg: Config, checkpoint_dir: Option<PathBuf>, l
         .await?;
     tracing::info!("shutting down: joining the trainer");
     // The service (and with it the engine's last handle) is gone once serve returns.
-    trainer.join();
-    acting_thread.join().ok();
+    running.join().ok();
     tracing::info!("trainer joined; bye");
     Ok(())
 }

@@ -1,14 +1,17 @@
 //! The gRPC service: turns wire messages into engine commands and back. Structural
 //! checks happen here; everything that needs the spec or a session, in the engine.
-use std::sync::Arc;
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
 
 use tonic::{Request, Response, Status};
 
 use crate::config::Config;
-use crate::engine::{Command, EngineHandle, RawObs, TransitionIn};
+use crate::engine::{Command, Engine, EngineHandle, RawObs, TransitionIn};
 use crate::error::Error;
-use crate::learn::learner::Learner;
-use crate::learn::trainer::{Request as TrainerRequest, TrainerHandle};
+use crate::learn::learner::{Counters, Learner};
+use crate::learn::replay::Replay;
+use crate::learn::trainer::{Request as TrainerRequest, Trainer, TrainerHandle};
 use crate::pb::{self, agent_server::Agent};
 use crate::spec::EnvSpec;
 use crate::stats::Stats;
@@ -20,9 +23,46 @@ pub struct AgentService {
     cfg: Config,
 }
 
+/// The threads behind a service and the replay store they share.
+pub struct Running {
+    pub replay: Arc<Mutex<Replay>>,
+    trainer: Trainer,
+    acting: JoinHandle<()>,
+}
+
+impl Running {
+    /// Stops the trainer (writing its final checkpoint where configured) and waits for
+    /// both threads; call it once the service is dropped, which closes the engine's
+    /// channel. Errs if the acting thread panicked.
+    pub fn join(self) -> std::thread::Result<()> {
+        self.trainer.join();
+        self.acting.join()
+    }
+}
+
 impl AgentService {
     pub fn new(engine: EngineHandle, trainer: TrainerHandle, stats: Arc<Stats>, cfg: Config) -> Self {
         AgentService { engine, trainer, stats, cfg }
+    }
+
+    /// Starts the trainer and the acting engine over one replay store and weight
+    /// mailbox. `resumed` is a checkpoint loaded for `cfg`, whose counters are already
+    /// in `stats`: the trainer continues it and acting starts from its weights.
+    pub fn start(
+        cfg: &Config,
+        stats: Arc<Stats>,
+        checkpoint_dir: Option<PathBuf>,
+        resumed: Option<(Learner, Counters)>,
+    ) -> (AgentService, Running) {
+        let replay = Arc::new(Mutex::new(Replay::new(cfg.replay.capacity_steps)));
+        let mailbox = Arc::new(Mutex::new(None));
+        let acting_start = resumed.as_ref().map(|(l, c)| (l.spec.clone(), l.snapshot(c.model_version)));
+        let (trainer, handle) =
+            Trainer::spawn(cfg.clone(), checkpoint_dir, resumed, replay.clone(), stats.clone(), mailbox.clone());
+        let (engine, acting) =
+            Engine::spawn(cfg.clone(), replay.clone(), stats.clone(), mailbox, handle.clone(), acting_start);
+        let service = AgentService::new(engine, handle, stats, cfg.clone());
+        (service, Running { replay, trainer, acting })
     }
 }
 

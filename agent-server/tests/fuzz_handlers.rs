@@ -3,12 +3,10 @@
 //! trainer in-process. Every answer must be a success or a client-error code (never
 //! INTERNAL, UNKNOWN or UNAVAILABLE, which a panic or a dead thread would give), and
 //! a well-behaved session beside them must keep working and lose no step.
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 
 use agent_server::config::Config;
-use agent_server::engine::Engine;
-use agent_server::learn::replay::{Replay, Rng};
-use agent_server::learn::trainer::Trainer;
+use agent_server::learn::replay::Rng;
 use agent_server::pb::{self, agent_server::Agent};
 use agent_server::service::AgentService;
 use agent_server::stats::Stats;
@@ -76,13 +74,7 @@ fn check<T>(what: &str, r: Result<tonic::Response<T>, tonic::Status>) -> Option<
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn random_requests_get_client_errors_and_a_good_session_keeps_working() {
     let cfg = Config::load("tiny", None, &["train.prefill_steps=32".into()]).unwrap();
-    let stats = Arc::new(Stats::default());
-    let replay = Arc::new(Mutex::new(Replay::new(cfg.replay.capacity_steps)));
-    let mailbox = Arc::new(Mutex::new(None));
-    let (trainer, trainer_handle) =
-        Trainer::spawn(cfg.clone(), None, None, replay.clone(), stats.clone(), mailbox.clone());
-    let (engine, acting) = Engine::spawn(cfg.clone(), replay, stats.clone(), mailbox, trainer_handle.clone(), None);
-    let svc = AgentService::new(engine, trainer_handle, stats.clone(), cfg);
+    let (svc, running) = AgentService::start(&cfg, Arc::new(Stats::default()), None, None);
 
     // The good session opens first, so the server's model is for its spec.
     let open = |spec, eval| Request::new(pb::OpenSessionRequest { spec: Some(spec), eval });
@@ -160,6 +152,5 @@ async fn random_requests_get_client_errors_and_a_good_session_keeps_working() {
     assert!(status.episodes_stored >= good_steps / 40);
     assert_ne!(status.trainer_state, pb::TrainerState::Failed as i32, "{}", status.trainer_message);
     drop(svc);
-    trainer.join();
-    acting.join().expect("the acting thread never panicked");
+    running.join().expect("the acting thread never panicked");
 }

@@ -10,26 +10,14 @@ use agent_server::model::{self, ActInput};
 use agent_server::spec::{ActionSpace, EnvSpec, ObsSpec};
 use tch::{Device, Kind, Tensor};
 
-fn arg(name: &str, default: &str) -> String {
-    let args: Vec<String> = std::env::args().collect();
-    args.iter()
-        .position(|a| a == name)
-        .and_then(|i| args.get(i + 1).cloned())
-        .unwrap_or_else(|| default.to_string())
-}
-
-fn percentile(sorted: &[f64], p: f64) -> f64 {
-    sorted[((sorted.len() - 1) as f64 * p).round() as usize]
-}
+#[path = "common/flags.rs"]
+mod flags;
+use flags::{all, arg, percentile};
 
 fn main() -> anyhow::Result<()> {
     let preset = arg("--preset", "cpu");
     let iters: usize = arg("--iters", "300").parse()?;
-    let sets: Vec<String> = {
-        let a: Vec<String> = std::env::args().collect();
-        a.windows(2).filter(|w| w[0] == "--set").map(|w| w[1].clone()).collect()
-    };
-    let cfg = Config::load(&preset, None, &sets)?;
+    let cfg = Config::load(&preset, None, &all("--set"))?;
     tch::set_num_threads(cfg.act.threads);
     println!("| preset | obs | conv dtype | sessions per pass | p50 ms | p99 ms | µs per session (p50) |");
     println!("|---|---|---|---:|---:|---:|---:|");

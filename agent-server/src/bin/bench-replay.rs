@@ -8,13 +8,9 @@ use agent_server::learn::replay::{assemble, EpisodeBuilder, Frames, Replay, Rng}
 use agent_server::spec::{ActionSpace, EnvSpec, ObsSpec};
 use tch::Device;
 
-fn arg(name: &str, default: &str) -> String {
-    let args: Vec<String> = std::env::args().collect();
-    args.iter()
-        .position(|a| a == name)
-        .and_then(|i| args.get(i + 1).cloned())
-        .unwrap_or_else(|| default.to_string())
-}
+#[path = "common/flags.rs"]
+mod flags;
+use flags::arg;
 
 /// Resident set size in bytes, from /proc/self/statm.
 fn rss() -> u64 {

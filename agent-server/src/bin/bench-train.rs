@@ -18,19 +18,9 @@ use agent_server::learn::learner::Learner;
 use agent_server::learn::replay::{assemble, Batch, Episode, Frames, Rng};
 use agent_server::spec::{ActionSpace, EnvSpec, ObsSpec};
 
-fn args() -> Vec<String> {
-    std::env::args().collect()
-}
-
-fn arg(name: &str, default: &str) -> String {
-    let a = args();
-    a.iter().position(|x| x == name).and_then(|i| a.get(i + 1).cloned()).unwrap_or_else(|| default.to_string())
-}
-
-fn all(name: &str) -> Vec<String> {
-    let a = args();
-    a.windows(2).filter(|w| w[0] == name).map(|w| w[1].clone()).collect()
-}
+#[path = "common/flags.rs"]
+mod flags;
+use flags::{all, arg, has};
 
 /// A preset name, or one of the DreamerV3 reference sizes, as a config.
 fn config(name: &str, sets: &[String]) -> anyhow::Result<Config> {
@@ -175,7 +165,7 @@ fn main() -> anyhow::Result<()> {
     let sets = all("--set");
     if let Some(one) = all("--wm-parts").first() {
         let (name, obs) = one.split_once('/').expect("--wm-parts preset/obs");
-        if !args().iter().any(|a| a == "--no-header") {
+        if !has("--no-header") {
             println!("| preset | obs | conv dtype | frames | ODL (f and f') | decoder | RSSM loop over the window |");
             println!("|---|---|---|---:|---:|---:|---:|");
         }

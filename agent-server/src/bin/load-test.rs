@@ -7,23 +7,20 @@
 //! Each client's observation is [client, episode, t, 0.5], so every stored episode can
 //! be checked: one client and episode throughout, t = 0, 1, ..., len in order, and the
 //! length that client sent. Episodes end at random lengths (terminated or truncated).
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 use std::time::Instant;
 
 use agent_server::config::Config;
-use agent_server::engine::Engine;
-use agent_server::learn::replay::{Frames, Replay, Rng};
-use agent_server::learn::trainer::Trainer;
+use agent_server::learn::replay::{Frames, Rng};
 use agent_server::pb::{self, agent_client::AgentClient, agent_server::AgentServer};
 use agent_server::service::AgentService;
 use agent_server::stats::Stats;
 use anyhow::{bail, ensure, Result};
 use tonic::transport::server::TcpIncoming;
 
-fn arg(name: &str, default: &str) -> String {
-    let a: Vec<String> = std::env::args().collect();
-    a.iter().position(|x| x == name).and_then(|i| a.get(i + 1).cloned()).unwrap_or_else(|| default.to_string())
-}
+#[path = "common/flags.rs"]
+mod flags;
+use flags::{arg, percentile};
 
 fn spec() -> pb::EnvSpec {
     pb::EnvSpec {
@@ -90,11 +87,7 @@ async fn main() -> Result<()> {
     let cfg = Config::load(&preset, None, &["train.prefill_steps=200".into()])?;
     tch::set_num_threads(1);
     let stats = Arc::new(Stats::default());
-    let replay = Arc::new(Mutex::new(Replay::new(cfg.replay.capacity_steps)));
-    let mailbox = Arc::new(Mutex::new(None));
-    let (trainer, handle) = Trainer::spawn(cfg.clone(), None, None, replay.clone(), stats.clone(), mailbox.clone());
-    let (engine, acting) = Engine::spawn(cfg.clone(), replay.clone(), stats.clone(), mailbox, handle.clone(), None);
-    let svc = AgentService::new(engine, handle, stats.clone(), cfg);
+    let (svc, running) = AgentService::start(&cfg, stats.clone(), None, None);
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
     let addr = format!("http://{}", listener.local_addr()?);
     let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
@@ -122,7 +115,7 @@ async fn main() -> Result<()> {
     let mut got: Vec<Vec<usize>> = vec![vec![]; n];
     let mut next_episode = vec![0usize; n];
     {
-        let replay = replay.lock().expect("replay lock");
+        let replay = running.replay.lock().expect("replay lock");
         for ep in replay.iter() {
             let Frames::F32(o) = &ep.obs else { bail!("vector episodes hold floats") };
             let (k, e) = (o[0] as usize, o[1] as usize);
@@ -142,7 +135,7 @@ async fn main() -> Result<()> {
 
     let mut ms: Vec<f64> = sent.iter().flat_map(|s| s.act_ms.iter().copied()).collect();
     ms.sort_by(f64::total_cmp);
-    let pct = |p: f64| ms[((ms.len() - 1) as f64 * p).round() as usize];
+    let pct = |p: f64| percentile(&ms, p);
     println!("| clients | steps sent = ingested | episodes stored, all whole and in order | gradient steps meanwhile | actions / s | Act p50 ms | p99 ms | max ms |");
     println!("|---:|---:|---:|---:|---:|---:|---:|---:|");
     println!(
@@ -155,7 +148,6 @@ async fn main() -> Result<()> {
     ensure!(grad > 0, "the trainer did not train during the load test");
     stop.send(()).ok();
     server.await??;
-    trainer.join();
-    acting.join().ok();
+    running.join().ok();
     Ok(())
 }
