@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Every benchmark, one after another: gradient step per preset (and at the DreamerV3
-# reference sizes, float32 and bfloat16 convolutions), the acting forward pass alone,
+# reference sizes, in bfloat16 and in float32), the acting forward pass alone,
 # Act latency / throughput over loopback gRPC, the client loop, replay. Run it on an
 # otherwise idle machine; ~10 minutes on 2 cores. The tables go to stdout and to
 # docker-less-scripts/results/bench/bench.md.
@@ -23,9 +23,9 @@ out=docker-less-scripts/results/bench/bench.md
     echo
     "$bin/bench-train" --presets "tiny cpu cpu,dmc-proprio dv3-small dv3-default paper" --steps 3
     echo
-    echo "The DreamerV3 reference sizes with float32 convolutions:"
+    echo "The DreamerV3 reference sizes in float32 throughout:"
     echo
-    "$bin/bench-train" --presets "dv3-small dv3-default" --obs pixels --steps 3 --set 'model.conv_dtype="float32"' | head -4
+    "$bin/bench-train" --presets "dv3-small dv3-default" --obs pixels --steps 3 --set 'model.conv_dtype="float32"' --set 'model.dense_dtype="float32"' | head -4
     echo
     echo "## Acting forward pass alone (bench-act, act.threads)"
     echo

@@ -82,24 +82,32 @@ pub struct ModelConfig {
     pub actor_min_std: f64,
     pub actor_max_std: f64,
     /// What the convolutions compute in; the weights are float32 either way.
-    pub conv_dtype: ConvDtype,
+    pub conv_dtype: Dtype,
+    /// What the dense layers' matmuls compute in (float32 weights, inputs and outputs).
+    /// Absent from configs written before it existed: float32.
+    #[serde(default = "Dtype::float32")]
+    pub dense_dtype: Dtype,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
-pub enum ConvDtype {
+pub enum Dtype {
     Float32,
     Bfloat16,
-    /// bfloat16 where the CPU has bf16 instructions (AVX512-BF16), else float32.
+    /// bfloat16 where the CPU has bf16 instructions (AVX512-BF16, AMX), else float32.
     Auto,
 }
 
-impl ConvDtype {
+impl Dtype {
+    fn float32() -> Dtype {
+        Dtype::Float32
+    }
+
     pub fn kind(self) -> tch::Kind {
         let bf16 = match self {
-            ConvDtype::Float32 => false,
-            ConvDtype::Bfloat16 => true,
-            ConvDtype::Auto => cpu_has_bf16(),
+            Dtype::Float32 => false,
+            Dtype::Bfloat16 => true,
+            Dtype::Auto => cpu_has_bf16(),
         };
         if bf16 {
             tch::Kind::BFloat16
@@ -165,6 +173,10 @@ pub struct ActConfig {
     pub batch_window_us: u64,
     pub max_batch: usize,
     pub session_idle_s: u64,
+    /// After each command the acting thread polls for the next one this long before
+    /// it sleeps (absent from older configs: 0, sleep at once).
+    #[serde(default)]
+    pub poll_us: u64,
 }
 
 impl Config {

@@ -18,7 +18,7 @@ use crate::error::Error;
 use crate::learn::replay::{Episode, EpisodeBuilder, Frames, Replay};
 use crate::learn::trainer::{Mailbox, Request, TrainerHandle};
 use crate::model::rssm::State;
-use crate::model::{self, residual, ActInput, ResWm, Snapshot};
+use crate::model::{self, residual, Prepared, ResWm, Snapshot};
 use crate::spec::{ActionSpace, EnvSpec, ObsSpec};
 use crate::stats::Stats;
 
@@ -78,6 +78,17 @@ struct Carry {
     prev_input: Tensor,
     prev_action: Tensor,
     prev_obs: Tensor,
+    /// The next step prepared ahead, with the weights' version it was computed with.
+    ahead: Option<(u64, Prepared)>,
+}
+
+/// What an answered batch of `Act`s leaves for [`Engine::prepare_ahead`].
+struct Ahead {
+    ids: Vec<u64>,
+    state: State,
+    input: Tensor,
+    obs: Tensor,
+    version: u64,
 }
 
 struct Session {
@@ -158,6 +169,9 @@ impl Engine {
             if self.last_reap.elapsed() >= REAP_EVERY {
                 self.reap_idle();
             }
+            if pending.is_none() {
+                pending = self.poll(&rx);
+            }
             let cmd = match pending.take() {
                 Some(c) => c,
                 None => match rx.recv_timeout(REAP_EVERY) {
@@ -175,6 +189,21 @@ impl Engine {
                 other => self.serve(other),
             }
         }
+    }
+
+    /// Waits `act.poll_us` for a command without sleeping: on an idle machine a
+    /// sleeping thread's wake-up is the largest cost of `Act` after the model itself.
+    /// Never while the trainer computes: then the cores are busy anyway, and polling
+    /// would only take time from it and from the clients (measured: Act p50 1.5 → 1.9 ms).
+    fn poll(&self, rx: &mpsc::Receiver<Command>) -> Option<Command> {
+        let until = Instant::now() + Duration::from_micros(self.cfg.act.poll_us);
+        while Instant::now() < until && !self.stats.trainer_busy.load(Ordering::Relaxed) {
+            if let Ok(cmd) = rx.try_recv() {
+                return Some(cmd);
+            }
+            std::thread::yield_now();
+        }
+        None
     }
 
     fn serve(&mut self, cmd: Command) {
@@ -356,7 +385,15 @@ impl Engine {
     fn act_merged(&mut self, items: Vec<(u64, RawObs)>, replies: Vec<(Reply<Vec<ActionOut>>, usize)>) {
         if replies.len() == 1 {
             let (reply, _) = replies.into_iter().next().expect("one reply");
-            let _ = reply.send(self.act(items));
+            match self.act(items) {
+                Ok((actions, ahead)) => {
+                    let _ = reply.send(Ok(actions));
+                    self.prepare_ahead(ahead);
+                }
+                Err(e) => {
+                    let _ = reply.send(Err(e));
+                }
+            }
             return;
         }
         // Check each call on its own, so one bad call does not fail its neighbours.
@@ -375,11 +412,12 @@ impl Engine {
         let (replies, items): (Vec<_>, Vec<_>) = groups.into_iter().unzip();
         let items: Vec<_> = items.into_iter().flatten().collect();
         match self.act(items) {
-            Ok(actions) => {
+            Ok((actions, ahead)) => {
                 let mut actions = actions.into_iter();
                 for (reply, n) in replies.into_iter().zip(sizes) {
                     let _ = reply.send(Ok(actions.by_ref().take(n).collect()));
                 }
+                self.prepare_ahead(ahead);
             }
             Err(e) => {
                 for reply in replies {
@@ -428,53 +466,73 @@ impl Engine {
         }
     }
 
-    fn act(&mut self, items: Vec<(u64, RawObs)>) -> Result<Vec<ActionOut>, Error> {
+    fn act(&mut self, items: Vec<(u64, RawObs)>) -> Result<(Vec<ActionOut>, Ahead), Error> {
         self.check_act(&items)?;
         self.split_long_episodes(&items);
         let acting = self.acting.as_ref().expect("checked");
-        let spec = &acting.spec;
-        let obs: Vec<Tensor> = items.iter().map(|(_, o)| obs_tensor(&spec.obs, o, self.device)).collect();
-        let (mut states, mut prev_inputs, mut prev_actions, mut prev_obs) = (vec![], vec![], vec![], vec![]);
+        let (spec, model, device) = (&acting.spec, &acting.model, self.device);
+        let obs: Vec<Tensor> = items.iter().map(|(_, o)| obs_tensor(&spec.obs, o, device)).collect();
         let a = spec.action.dim();
-        for ((id, _), o) in items.iter().zip(&obs) {
+        // Rows whose step was prepared ahead with these weights reuse that; the others
+        // (episode starts, or new weights since) prepare now, in one batch.
+        let mut prepared: Vec<Option<Prepared>> = Vec::with_capacity(items.len());
+        let mut prev_actions = Vec::with_capacity(items.len());
+        let (mut missing, mut states, mut inputs, mut prev_obs) = (vec![], vec![], vec![], vec![]);
+        for (i, ((id, _), o)) in items.iter().zip(&obs).enumerate() {
             match &self.sessions[id].carry {
                 Some(c) => {
-                    states.push(c.state.shallow());
-                    prev_inputs.push(c.prev_input.shallow_clone());
                     prev_actions.push(c.prev_action.shallow_clone());
-                    prev_obs.push(c.prev_obs.shallow_clone());
+                    match &c.ahead {
+                        Some((version, p)) if *version == acting.version => {
+                            prepared.push(Some(p.shallow()));
+                            continue;
+                        }
+                        _ => {
+                            states.push(c.state.shallow());
+                            inputs.push(c.prev_input.shallow_clone());
+                            prev_obs.push(c.prev_obs.shallow_clone());
+                        }
+                    }
                 }
                 None => {
                     // Episode start: zero state, a_{-1} = 0, u_{-1} = 0 and o_{-1} = o_0.
-                    states.push(acting.model.rssm.initial(1, self.device));
-                    prev_inputs.push(Tensor::zeros([1, acting.model.input_dim], (Kind::Float, self.device)));
-                    prev_actions.push(Tensor::zeros([1, a], (Kind::Float, self.device)));
+                    prev_actions.push(Tensor::zeros([1, a], (Kind::Float, device)));
+                    states.push(model.rssm.initial(1, device));
+                    inputs.push(Tensor::zeros([1, model.input_dim], (Kind::Float, device)));
                     prev_obs.push(o.shallow_clone());
                 }
             }
+            prepared.push(None);
+            missing.push(i);
         }
+        if !missing.is_empty() {
+            let now = tch::no_grad(|| {
+                model.prepare(&State::cat(&states), &Tensor::cat(&inputs, 0), &Tensor::cat(&prev_obs, 0))
+            });
+            for (k, i) in missing.into_iter().enumerate() {
+                prepared[i] = Some(now.row(k as i64));
+            }
+        }
+        let prepared: Vec<Prepared> = prepared.into_iter().map(|p| p.expect("every row prepared")).collect();
         self.stats.act_forward_passes.fetch_add(1, Ordering::Relaxed);
         self.stats.act_items.fetch_add(items.len() as u64, Ordering::Relaxed);
-        let cat_state = State::cat(&states);
         let det: Vec<bool> = items.iter().map(|(id, _)| self.sessions[id].eval).collect();
         let obs_b = Tensor::cat(&obs, 0);
-        let prev_action_b = Tensor::cat(&prev_actions, 0);
         let out = tch::no_grad(|| {
-            acting.model.act(&ActInput {
-                obs: &obs_b,
-                prev_obs: &Tensor::cat(&prev_obs, 0),
-                prev_state: &cat_state,
-                prev_input: &Tensor::cat(&prev_inputs, 0),
-                prev_action: &prev_action_b,
-                deterministic: &Tensor::from_slice(&det).to_device(self.device),
-            })
+            model.act_prepared(
+                &obs_b,
+                &Prepared::cat(&prepared),
+                &Tensor::cat(&prev_actions, 0),
+                &Tensor::from_slice(&det).to_device(device),
+            )
         });
         let action_rows: Vec<f32> = to_vec(&out.action);
         let residual_rows: Vec<f32> = to_vec(&out.residual);
         let input_rows: Vec<f32> = to_vec(&out.input);
-        let u = acting.model.input_dim as usize;
+        let u = model.input_dim as usize;
         let version = acting.version;
         let mut replies = Vec::with_capacity(items.len());
+        let mut ids = Vec::with_capacity(items.len());
         for (i, ((id, raw), o)) in items.into_iter().zip(obs).enumerate() {
             let row = |v: &[f32]| v[i * a as usize..(i + 1) * a as usize].to_vec();
             let (action, resid) = (row(&action_rows), row(&residual_rows));
@@ -492,6 +550,7 @@ impl Engine {
                 prev_input: out.input.narrow(0, i, 1),
                 prev_action: out.action.narrow(0, i, 1),
                 prev_obs: o,
+                ahead: None,
             });
             session.awaiting_observe = true;
             session.last_call = Instant::now();
@@ -499,8 +558,22 @@ impl Engine {
                 ep.push_step(&raw.into_frames(), &action, &input_rows[i as usize * u..(i as usize + 1) * u]);
             }
             replies.push(ActionOut { session: id, action, residual: resid, env_action, discrete, version });
+            ids.push(id);
         }
-        Ok(replies)
+        let ahead = Ahead { ids, state: out.state, input: out.input, obs: obs_b, version };
+        Ok((replies, ahead))
+    }
+
+    /// Prepares these sessions' next step (see [`Prepared`]) once their replies are out,
+    /// while their clients step their envs.
+    fn prepare_ahead(&mut self, ahead: Ahead) {
+        let Some(acting) = &self.acting else { return };
+        let next = tch::no_grad(|| acting.model.prepare(&ahead.state, &ahead.input, &ahead.obs));
+        for (i, id) in ahead.ids.iter().enumerate() {
+            if let Some(carry) = self.sessions.get_mut(id).and_then(|s| s.carry.as_mut()) {
+                carry.ahead = Some((ahead.version, next.row(i as i64)));
+            }
+        }
     }
 
     fn observe(&mut self, items: Vec<TransitionIn>) -> Result<u64, Error> {
@@ -651,4 +724,75 @@ fn obs_tensor(spec: &ObsSpec, obs: &RawObs, device: Device) -> Tensor {
 
 fn to_vec(t: &Tensor) -> Vec<f32> {
     t.to_device(Device::Cpu).to_kind(Kind::Float).contiguous().view([-1]).try_into().expect("float tensor")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::ActInput;
+    use crate::spec::ObsSpec;
+
+    /// Acting with steps prepared ahead computes what the model's whole acting pass
+    /// computes, step after step, and a prepared step is redone when new weights
+    /// arrive between two Acts (else step 3 would mix old and new weights).
+    #[test]
+    fn prepared_steps_match_the_full_acting_pass_across_new_weights() {
+        let _rng = crate::torch_rng_lock();
+        let cfg = Config::preset("tiny").unwrap();
+        let spec = EnvSpec {
+            obs: ObsSpec::Pixels { height: 16, width: 16, channels: 3 },
+            action: ActionSpace::Box { low: vec![-1.0; 2], high: vec![1.0; 2] },
+        };
+        let replay = Arc::new(Mutex::new(Replay::new(10_000)));
+        let mailbox: Mailbox = Arc::new(Mutex::new(None));
+        let (trainer, requests) = TrainerHandle::detached();
+        let (engine, thread) =
+            Engine::spawn(cfg.clone(), replay, Arc::new(Stats::default()), mailbox.clone(), trainer, None);
+        let rt = tokio::runtime::Builder::new_current_thread().build().unwrap();
+        let (id, _) = rt.block_on(engine.call(|reply| Command::Open { spec: spec.clone(), eval: true, reply })).unwrap();
+        let Ok(Request::Start { weights, .. }) = requests.recv() else { panic!("no Start") };
+        let (vs, reference) = model::build(&cfg.model, &spec, Device::Cpu);
+        weights.load_into(&vs);
+
+        let mut rng = crate::learn::replay::Rng::new(5);
+        let frames: Vec<Vec<u8>> = (0..6).map(|_| (0..16 * 16 * 3).map(|_| rng.below(256) as u8).collect()).collect();
+        let as_tensor = |f: &[u8]| Tensor::from_slice(f).view([1, 16, 16, 3]);
+        let mut state = reference.rssm.initial(1, Device::Cpu);
+        let zeros = || Tensor::zeros([1, 2], (Kind::Float, Device::Cpu));
+        let (mut prev_input, mut prev_action) = (zeros(), zeros());
+        let mut prev_obs = as_tensor(&frames[0]);
+        for (t, frame) in frames.iter().enumerate() {
+            if t == 3 {
+                tch::no_grad(|| {
+                    for mut w in vs.trainable_variables() {
+                        let _ = w.g_add_(&(w.randn_like() * 0.1));
+                    }
+                });
+                *mailbox.lock().unwrap() = Some(Snapshot::of(&vs, 7));
+            }
+            let obs = RawObs { shape: vec![16, 16, 3], uint8: frame.clone(), float: vec![] };
+            let got = rt.block_on(engine.call(|reply| Command::Act { items: vec![(id, obs)], reply })).unwrap();
+            let o = as_tensor(frame);
+            let want = tch::no_grad(|| {
+                reference.act(&ActInput {
+                    obs: &o,
+                    prev_obs: &prev_obs,
+                    prev_state: &state,
+                    prev_input: &prev_input,
+                    prev_action: &prev_action,
+                    deterministic: &Tensor::from_slice(&[true]),
+                })
+            });
+            let want_action: Vec<f32> = to_vec(&want.action);
+            for (g, w) in got[0].action.iter().zip(&want_action) {
+                assert!((g - w).abs() < 1e-5, "step {t}: engine {:?}, model {want_action:?}", got[0].action);
+            }
+            assert_eq!(got[0].version, if t < 3 { 0 } else { 7 });
+            (state, prev_input, prev_action, prev_obs) = (want.state, want.input, want.action, o);
+            let step = TransitionIn { session: id, reward: 0.0, terminated: false, truncated: false, final_obs: None };
+            rt.block_on(engine.call(|reply| Command::Observe { items: vec![step], reply })).unwrap();
+        }
+        drop(engine);
+        thread.join().unwrap();
+    }
 }

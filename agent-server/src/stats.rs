@@ -1,7 +1,7 @@
 //! Counters shared by the service, the acting engine and the trainer. Status
 //! reads them without waiting on either thread.
 use std::collections::BTreeMap;
-use std::sync::atomic::{AtomicU32, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
 use std::sync::Mutex;
 
 use crate::pb::TrainerState;
@@ -24,6 +24,8 @@ pub struct Stats {
     pub act_items: AtomicU64,
     /// Sessions closed because no call named them for `act.session_idle_s`.
     pub sessions_reclaimed: AtomicU64,
+    /// The trainer is inside a gradient step (the acting thread then never polls).
+    pub trainer_busy: AtomicBool,
     pub trainer: Mutex<TrainerStatus>,
     pub spec: Mutex<Option<EnvSpec>>,
 }

@@ -26,7 +26,15 @@ use flags::{all, arg, has};
 fn config(name: &str, sets: &[String]) -> anyhow::Result<Config> {
     let extra: &[&str] = match name {
         "dv3-small" => &["model.deter=200", "model.mlp_units=200", "model.cnn_depth=16", "train.batch_size=16", "train.seq_len=50"],
-        "dv3-default" => &["model.deter=512", "model.mlp_units=512", "model.cnn_depth=32", "train.batch_size=16", "train.seq_len=64"],
+        // At 512 units bfloat16 matmuls pay for their casts (at 200 they do not).
+        "dv3-default" => &[
+            "model.deter=512",
+            "model.mlp_units=512",
+            "model.cnn_depth=32",
+            "train.batch_size=16",
+            "train.seq_len=64",
+            "model.dense_dtype=\"auto\"",
+        ],
         _ => &[],
     };
     let preset = if extra.is_empty() { name } else { "cpu" };
@@ -122,7 +130,8 @@ fn wm_parts(name: &str, obs: &str, steps: usize, sets: &[String]) -> anyhow::Res
         }
         Tensor::stack(&out, 0)
     });
-    println!("| {name} | {obs} | {:?} | {n} | {odl:.3} | {decoder:.3} | {rssm:.3} |", cfg.model.conv_dtype.kind());
+    let (conv, dense) = (dtype_name(cfg.model.conv_dtype.kind()), dtype_name(cfg.model.dense_dtype.kind()));
+    println!("| {name} | {obs} | {conv} / {dense} | {n} | {odl:.3} | {decoder:.3} | {rssm:.3} |");
     Ok(())
 }
 
@@ -148,11 +157,12 @@ fn child(name: &str, obs: &str, steps: usize, sets: &[String]) -> anyhow::Result
     };
     let phases: Vec<String> = phases.iter().map(|(k, v)| format!("{k}={v:.4}")).collect();
     println!(
-        "ROW|{name}|{label}|{}/{}/{}|{b} x {l}|{:?}|{per:.3}|{:.2}|{:.2}|{}",
+        "ROW|{name}|{label}|{}/{}/{}|{b} x {l}|{} / {}|{per:.3}|{:.2}|{:.2}|{}",
         m.deter,
         m.mlp_units,
         m.cnn_depth,
-        m.conv_dtype.kind(),
+        dtype_name(m.conv_dtype.kind()),
+        dtype_name(m.dense_dtype.kind()),
         1.0 / per,
         peak_rss() as f64 / (1u64 << 30) as f64,
         phases.join(",")
@@ -166,7 +176,7 @@ fn main() -> anyhow::Result<()> {
     if let Some(one) = all("--wm-parts").first() {
         let (name, obs) = one.split_once('/').expect("--wm-parts preset/obs");
         if !has("--no-header") {
-            println!("| preset | obs | conv dtype | frames | ODL (f and f') | decoder | RSSM loop over the window |");
+            println!("| preset | obs | conv / dense dtype | frames | ODL (f and f') | decoder | RSSM loop over the window |");
             println!("|---|---|---|---:|---:|---:|---:|");
         }
         return wm_parts(name, obs, steps, &sets);
@@ -177,7 +187,7 @@ fn main() -> anyhow::Result<()> {
     }
     let presets = arg("--presets", "tiny cpu");
     let obs = arg("--obs", "pixels,vector");
-    println!("| preset | obs | deter/units/depth | batch x len | conv dtype | s / step | grad steps / s | peak GiB |");
+    println!("| preset | obs | deter/units/depth | batch x len | conv / dense dtype | s / step | grad steps / s | peak GiB |");
     println!("|---|---|---|---|---|---:|---:|---:|");
     let mut breakdown = Vec::new();
     for name in presets.split_whitespace() {
@@ -210,4 +220,12 @@ fn main() -> anyhow::Result<()> {
         }
     }
     Ok(())
+}
+
+fn dtype_name(kind: tch::Kind) -> &'static str {
+    if kind == tch::Kind::BFloat16 {
+        "bf16"
+    } else {
+        "f32"
+    }
 }

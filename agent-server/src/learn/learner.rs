@@ -206,8 +206,12 @@ pub fn check_compatible(saved: &Config, running: &Config) -> Result<()> {
             saved.model.variant.name()
         );
     }
-    // The weights are float32 whatever the convolutions compute in, so that may differ.
-    let same = crate::config::ModelConfig { conv_dtype: running.model.conv_dtype, ..saved.model.clone() };
+    // The weights are float32 whatever the layers compute in, so that may differ.
+    let same = crate::config::ModelConfig {
+        conv_dtype: running.model.conv_dtype,
+        dense_dtype: running.model.dense_dtype,
+        ..saved.model.clone()
+    };
     if same != running.model {
         bail!(
             "the checkpoint's model config differs from this server's:\n  checkpoint: {:?}\n  server:     {:?}",
@@ -255,6 +259,7 @@ fn prune(dir: &Path, current: &str, keep: usize) {
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
+    use crate::config::Dtype;
     use crate::learn::replay::{assemble, Episode, Frames};
     use crate::model::ActInput;
     use crate::spec::{ActionSpace, ObsSpec};
@@ -319,11 +324,11 @@ pub(crate) mod tests {
         assert!(after * 3.0 < before, "world-model loss {before} -> {after}");
     }
 
-    /// With bfloat16 convolutions (`conv_dtype = "auto"` resolves to them on bf16 CPUs),
+    /// With bfloat16 convolutions and dense layers (`"auto"` resolves to them on bf16 CPUs),
     /// the pixel reconstruction still learns: frames are a fixed pattern scaled by a
     /// hidden state that follows the actions.
     #[test]
-    fn pixel_reconstruction_falls_with_bf16_convolutions() {
+    fn pixel_reconstruction_falls_in_bf16() {
         let _rng = crate::torch_rng_lock();
         tch::set_num_threads(1);
         tch::manual_seed(0);
@@ -332,7 +337,7 @@ pub(crate) mod tests {
             action: ActionSpace::Box { low: vec![-1.0], high: vec![1.0] },
         };
         let mut cfg = tiny();
-        cfg.model.conv_dtype = crate::config::ConvDtype::Bfloat16;
+        (cfg.model.conv_dtype, cfg.model.dense_dtype) = (Dtype::Bfloat16, Dtype::Bfloat16);
         let mut rng = super::super::replay::Rng::new(3);
         let pattern: Vec<f32> = (0..16 * 16 * 3).map(|_| rng.below(256) as f32).collect();
         let episodes: Vec<_> = (0..4)
@@ -503,12 +508,11 @@ pub(crate) mod tests {
         let err = learner.save(&dir, &Counters::default()).err().expect("refused");
         assert!(format!("{err:#}").contains("non-finite"), "{err:#}");
         assert_eq!(Learner::latest(&dir).unwrap(), Some(path.clone()));
-        // What the convolutions compute in is not part of the weights: that loads.
+        // What the layers compute in is not part of the weights: that loads.
         let mut other = cfg.clone();
-        other.model.conv_dtype = match cfg.model.conv_dtype {
-            crate::config::ConvDtype::Float32 => crate::config::ConvDtype::Bfloat16,
-            _ => crate::config::ConvDtype::Float32,
-        };
+        let flip = |d| if d == Dtype::Float32 { Dtype::Bfloat16 } else { Dtype::Float32 };
+        other.model.conv_dtype = flip(cfg.model.conv_dtype);
+        other.model.dense_dtype = flip(cfg.model.dense_dtype);
         assert!(Learner::load(&path, &other).is_ok());
         std::fs::remove_dir_all(&dir).unwrap();
     }

@@ -38,6 +38,13 @@ pub struct TrainerHandle {
 }
 
 impl TrainerHandle {
+    /// A handle whose requests the caller receives, in place of a trainer thread.
+    #[cfg(test)]
+    pub(crate) fn detached() -> (Self, Receiver<Request>) {
+        let (tx, rx) = mpsc::channel();
+        (TrainerHandle { tx }, rx)
+    }
+
     pub fn send(&self, request: Request) {
         let _ = self.tx.send(request);
     }
@@ -235,8 +242,11 @@ fn run(sh: &Shared, resumed: Option<(Learner, Counters)>, rx: Receiver<Request>)
             std::thread::sleep(Duration::from_millis(20));
             continue;
         };
+        sh.stats.trainer_busy.store(true, Ordering::Relaxed);
         let batch = assemble(&picks, l, &r.learner.spec, r.learner.cfg.device());
-        let terms = r.learner.train_step(&batch)?;
+        let terms = r.learner.train_step(&batch);
+        sh.stats.trainer_busy.store(false, Ordering::Relaxed);
+        let terms = terms?;
         let steps = sh.stats.gradient_steps.fetch_add(1, Ordering::SeqCst) + 1;
         sh.stats.replayed_steps.fetch_add(per_step, Ordering::SeqCst);
         {

@@ -47,7 +47,7 @@ impl Actor {
     pub fn new(vs: nn::Path, cfg: &ModelConfig, feat: i64, action_dim: i64, discrete: bool) -> Self {
         let out = if discrete { action_dim } else { 2 * action_dim };
         Actor {
-            net: Mlp::new(vs, feat + action_dim, cfg.mlp_units, cfg.mlp_layers, out),
+            net: Mlp::new(vs, feat + action_dim, cfg.mlp_units, cfg.mlp_layers, out, cfg.dense_dtype.kind()),
             discrete,
             residual: cfg.variant.residual_actions(),
             prev_in_transition: cfg.transition_prev_action,

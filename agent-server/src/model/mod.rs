@@ -85,6 +85,31 @@ pub struct ActInput<'a> {
     pub deterministic: &'a Tensor,
 }
 
+/// The part of step t's acting pass that step t−1 already determines: the prior
+/// `p(s_t | s_{t-1}, u_{t-1})` and `f'(o_{t-1})`. The engine computes it right after
+/// answering step t−1, so step t's `Act` waits only for what needs `o_t`.
+pub struct Prepared {
+    pub prior: State,
+    /// `None` in the `no-odl` variant.
+    pub prev_features: Option<Tensor>,
+}
+
+impl Prepared {
+    pub fn shallow(&self) -> Prepared {
+        Prepared { prior: self.prior.shallow(), prev_features: self.prev_features.as_ref().map(|f| f.shallow_clone()) }
+    }
+
+    pub fn row(&self, i: i64) -> Prepared {
+        Prepared { prior: self.prior.row(i), prev_features: self.prev_features.as_ref().map(|f| f.narrow(0, i, 1)) }
+    }
+
+    pub fn cat(rows: &[Prepared]) -> Prepared {
+        let priors: Vec<State> = rows.iter().map(|r| r.prior.shallow()).collect();
+        let features: Option<Vec<&Tensor>> = rows.iter().map(|r| r.prev_features.as_ref()).collect();
+        Prepared { prior: State::cat(&priors), prev_features: features.map(|f| Tensor::cat(&f, 0)) }
+    }
+}
+
 pub struct ActOutput {
     pub state: State,
     pub residual: Tensor,
@@ -98,29 +123,23 @@ impl ResWm {
         let a = spec.action.dim();
         let u = residual::input_dim(a, cfg.transition_prev_action);
         let feat = cfg.deter + cfg.stoch;
-        let (units, layers) = (cfg.mlp_units, cfg.mlp_layers);
+        let (units, layers, dtype) = (cfg.mlp_units, cfg.mlp_layers, cfg.dense_dtype.kind());
         let decoder = match spec.obs {
-            ObsSpec::Pixels { height, width, channels } => Decoder::Image(ConvDecoder::new(
-                &vs / "decoder",
-                feat,
-                height,
-                width,
-                channels,
-                cfg.cnn_depth,
-                cfg.conv_dtype.kind(),
-            )),
-            ObsSpec::Vector { dim } => Decoder::Vector(Mlp::new(&vs / "decoder", feat, units, layers, dim)),
+            ObsSpec::Pixels { height, width, channels } => {
+                Decoder::Image(ConvDecoder::new(&vs / "decoder", feat, [height, width, channels], cfg))
+            }
+            ObsSpec::Vector { dim } => Decoder::Vector(Mlp::new(&vs / "decoder", feat, units, layers, dim, dtype)),
         };
         ResWm {
             spec: spec.clone(),
             odl: Odl::new(&vs / "odl", &spec.obs, cfg),
             rssm: Rssm::new(&vs / "rssm", cfg, u),
             decoder,
-            reward: Mlp::new(&vs / "reward", feat + u, units, layers, 1),
-            cont: Mlp::new(&vs / "cont", feat, units, layers, 1),
+            reward: Mlp::new(&vs / "reward", feat + u, units, layers, 1, dtype),
+            cont: Mlp::new(&vs / "cont", feat, units, layers, 1, dtype),
             actor: Actor::new(&vs / "actor", cfg, feat, a, spec.action.is_discrete()),
-            critic: Mlp::new(&vs / "critic", feat + a, units, layers, 1),
-            critic_target: Mlp::new(&vs / "critic_target", feat + a, units, layers, 1),
+            critic: Mlp::new(&vs / "critic", feat + a, units, layers, 1, dtype),
+            critic_target: Mlp::new(&vs / "critic_target", feat + a, units, layers, 1, dtype),
             input_dim: u,
         }
     }
@@ -129,15 +148,29 @@ impl ResWm {
         self.spec.action.dim()
     }
 
-    /// ODL → RSSM posterior → residual actor → `a_t`. Call under `no_grad`.
+    /// ODL → RSSM posterior → residual actor → `a_t`: [`ResWm::prepare`] then
+    /// [`ResWm::act_prepared`]. Call under `no_grad`.
     pub fn act(&self, input: &ActInput) -> ActOutput {
-        let obs = nets::preprocess(input.obs, &self.spec.obs);
-        let prev_obs = nets::preprocess(input.prev_obs, &self.spec.obs);
-        let embed = self.odl.forward(&obs, &prev_obs);
-        let det = input.deterministic;
+        let prepared = self.prepare(input.prev_state, input.prev_input, input.prev_obs);
+        self.act_prepared(input.obs, &prepared, input.prev_action, input.deterministic)
+    }
+
+    /// From step t−1's posterior, transition input and raw observation. The prior's
+    /// sample is never used (the posterior reads its deterministic state), so none is drawn.
+    pub fn prepare(&self, prev_state: &State, prev_input: &Tensor, prev_obs: &Tensor) -> Prepared {
+        let prev_obs = nets::preprocess(prev_obs, &self.spec.obs);
+        Prepared {
+            prior: self.rssm.img_step(prev_state, prev_input, false),
+            prev_features: self.odl.prev_features(&prev_obs),
+        }
+    }
+
+    /// The rest of step t from the raw `o_t`: ODL embedding, posterior, actor.
+    pub fn act_prepared(&self, obs: &Tensor, prepared: &Prepared, prev_action: &Tensor, det: &Tensor) -> ActOutput {
+        let obs = nets::preprocess(obs, &self.spec.obs);
+        let embed = self.odl.embed(&obs, prepared.prev_features.as_ref());
         // Eval rows take the posterior's mean too, so they are fully deterministic.
-        let prior = self.rssm.img_step(input.prev_state, input.prev_input, true);
-        let sampled = self.rssm.obs_step(&prior, &embed, true);
+        let sampled = self.rssm.obs_step(&prepared.prior, &embed, true);
         let d = det.view([-1, 1]);
         let state = State {
             stoch: sampled.mean.where_self(&d, &sampled.stoch),
@@ -145,8 +178,8 @@ impl ResWm {
             mean: sampled.mean,
             std: sampled.std,
         };
-        let dist = self.actor.dist(&state.feat(), input.prev_action);
-        let choice = self.actor.choose(&dist, input.prev_action, det);
+        let dist = self.actor.dist(&state.feat(), prev_action);
+        let choice = self.actor.choose(&dist, prev_action, det);
         ActOutput { state, residual: choice.residual, action: choice.action, input: choice.input }
     }
 

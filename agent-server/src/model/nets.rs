@@ -1,28 +1,61 @@
-//! Building blocks: MLP, conv encoder and decoder. Every hidden layer is
+//! Building blocks: dense layer, MLP, conv encoder and decoder. Every hidden layer is
 //! Linear/Conv → LayerNorm → SiLU, as in DreamerV3; LayerNorm keeps the tiny and
 //! the large presets equally well conditioned.
+//!
+//! Convolutions compute in the model's `conv_dtype`, dense layers in its `dense_dtype`
+//! (bfloat16 or float32), from float32 weights cast per call as autocast does, so the
+//! optimiser, checkpoints and gradients stay float32. With bfloat16, oneDNN runs them on
+//! the CPU's AMX / AVX512-BF16 units: on this project's 2-core VM a 800x400→600 matmul
+//! took 0.49 ms instead of 2.67 ms on one thread. Dense layers gain from it only when they
+//! are wide (README, Speed): at 200 units the casts around the matmul cost what it saves.
 use tch::nn::{self, Module};
 use tch::{Kind, Tensor};
 
+use crate::config::ModelConfig;
 use crate::spec::ObsSpec;
+
+/// A linear layer whose matmul runs in `dtype`; float32 in, float32 out, so the
+/// LayerNorms and activations around it stay float32 (faster than bfloat16 ones on CPU).
+#[derive(Debug)]
+pub struct Dense {
+    lin: nn::Linear,
+    dtype: Kind,
+}
+
+impl Dense {
+    pub fn new(vs: nn::Path, input: i64, output: i64, bias: bool, dtype: Kind) -> Self {
+        let cfg = nn::LinearConfig { bias, ..Default::default() };
+        Dense { lin: nn::linear(vs, input, output, cfg), dtype }
+    }
+}
+
+impl Module for Dense {
+    fn forward(&self, xs: &Tensor) -> Tensor {
+        if self.dtype == Kind::Float {
+            return xs.apply(&self.lin);
+        }
+        let (w, b) = (self.lin.ws.to_kind(self.dtype), self.lin.bs.as_ref().map(|b| b.to_kind(self.dtype)));
+        xs.to_kind(self.dtype).linear(&w, b.as_ref()).to_kind(Kind::Float)
+    }
+}
 
 #[derive(Debug)]
 pub struct Mlp {
-    hidden: Vec<(nn::Linear, nn::LayerNorm)>,
-    out: nn::Linear,
+    hidden: Vec<(Dense, nn::LayerNorm)>,
+    out: Dense,
 }
 
 impl Mlp {
-    pub fn new(vs: nn::Path, input: i64, units: i64, layers: i64, output: i64) -> Self {
+    pub fn new(vs: nn::Path, input: i64, units: i64, layers: i64, output: i64, dtype: Kind) -> Self {
         let mut hidden = Vec::new();
         let mut width = input;
         for i in 0..layers {
-            let lin = nn::linear(&vs / format!("l{i}"), width, units, Default::default());
+            let lin = Dense::new(&vs / format!("l{i}"), width, units, true, dtype);
             let ln = nn::layer_norm(&vs / format!("n{i}"), vec![units], Default::default());
             hidden.push((lin, ln));
             width = units;
         }
-        let out = nn::linear(&vs / "out", width, output, Default::default());
+        let out = Dense::new(&vs / "out", width, output, true, dtype);
         Mlp { hidden, out }
     }
 }
@@ -49,11 +82,10 @@ pub struct ConvEncoder {
 const STRIDE: i64 = 2;
 const PADDING: i64 = 1;
 
-/// A convolution computed in `dtype` (weights stay float32 and are cast per call, as
-/// autocast does). Activations stay in `dtype` through the LayerNorms (whose statistics
-/// libtorch accumulates in float32) up to the network's output, which is float32: a cast
-/// per layer would cost as much memory traffic as it saves. With bfloat16, oneDNN runs the
-/// convolutions on the CPU's bf16 units (AMX / AVX512-BF16).
+/// A convolution computed in `dtype`. Unlike [`Dense`], activations stay in `dtype`
+/// through the LayerNorms (whose statistics libtorch accumulates in float32) up to the
+/// network's output, which is float32: on feature maps a cast per layer would cost as
+/// much memory traffic as it saves.
 fn conv(x: &Tensor, c: &nn::Conv2D, dtype: Kind) -> Tensor {
     if dtype == Kind::Float {
         return x.apply(c);
@@ -107,16 +139,17 @@ impl Module for ConvEncoder {
 /// transposed convolutions back to [C, H, W]. Outputs the image mean.
 #[derive(Debug)]
 pub struct ConvDecoder {
-    input: nn::Linear,
+    input: Dense,
     deconvs: Vec<(nn::ConvTranspose2D, Option<nn::LayerNorm>)>,
     start: [i64; 3],
     dtype: Kind,
 }
 
 impl ConvDecoder {
-    pub fn new(vs: nn::Path, feat: i64, height: i64, width: i64, channels: i64, depth: i64, dtype: Kind) -> Self {
+    pub fn new(vs: nn::Path, feat: i64, obs: [i64; 3], cfg: &ModelConfig) -> Self {
+        let ([height, width, channels], depth, dtype) = (obs, cfg.cnn_depth, cfg.conv_dtype.kind());
         let start = [depth * 8, height / 16, width / 16];
-        let input = nn::linear(&vs / "in", feat, start.iter().product(), Default::default());
+        let input = Dense::new(&vs / "in", feat, start.iter().product(), true, cfg.dense_dtype.kind());
         let cfg = nn::ConvTransposeConfig { stride: STRIDE, padding: PADDING, ..Default::default() };
         let mut deconvs = Vec::new();
         for i in 0..4 {
@@ -155,12 +188,20 @@ pub enum ObsNet {
 }
 
 impl ObsNet {
-    pub fn new(vs: nn::Path, obs: &ObsSpec, depth: i64, units: i64, layers: i64, dtype: Kind) -> Self {
+    pub fn new(vs: nn::Path, obs: &ObsSpec, cfg: &ModelConfig) -> Self {
         match *obs {
-            ObsSpec::Pixels { height, width, channels } => {
-                ObsNet::Conv(ConvEncoder::new(vs, height, width, channels, depth, dtype))
+            ObsSpec::Pixels { height, width, channels } => ObsNet::Conv(ConvEncoder::new(
+                vs,
+                height,
+                width,
+                channels,
+                cfg.cnn_depth,
+                cfg.conv_dtype.kind(),
+            )),
+            ObsSpec::Vector { dim } => {
+                let (units, layers) = (cfg.mlp_units, cfg.mlp_layers);
+                ObsNet::Mlp(Mlp::new(vs, dim, units, layers, units, cfg.dense_dtype.kind()), units)
             }
-            ObsSpec::Vector { dim } => ObsNet::Mlp(Mlp::new(vs, dim, units, layers, units), units),
         }
     }
 
@@ -194,30 +235,37 @@ pub fn preprocess(obs: &Tensor, spec: &ObsSpec) -> Tensor {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::config::{Config, Dtype};
     use tch::Device;
 
-    /// bfloat16 convolutions compute nearly what float32 ones do with the same weights,
-    /// and their gradients reach the float32 weights.
+    /// bfloat16 convolutions and dense layers compute nearly what float32 ones do with
+    /// the same weights, and their gradients reach the float32 weights.
     #[test]
-    fn bf16_convolutions_match_float32_and_train_float32_weights() {
+    fn bf16_layers_match_float32_and_train_float32_weights() {
         let _rng = crate::torch_rng_lock();
-        let build = |dtype| {
+        let build = |dtype: Dtype| {
+            let mut cfg = Config::preset("tiny").unwrap().model;
+            (cfg.cnn_depth, cfg.conv_dtype, cfg.dense_dtype) = (8, dtype, dtype);
             let vs = nn::VarStore::new(Device::Cpu);
-            let enc = ConvEncoder::new(&vs.root() / "e", 32, 32, 3, 8, dtype);
-            let dec = ConvDecoder::new(&vs.root() / "d", enc.out_dim, 32, 32, 3, 8, dtype);
-            (vs, enc, dec)
+            let enc = ConvEncoder::new(&vs.root() / "e", 32, 32, 3, 8, cfg.conv_dtype.kind());
+            let dec = ConvDecoder::new(&vs.root() / "d", enc.out_dim, [32, 32, 3], &cfg);
+            let head = Mlp::new(&vs.root() / "h", enc.out_dim, 64, 2, 1, cfg.dense_dtype.kind());
+            (vs, enc, dec, head)
         };
-        let (vs32, enc32, dec32) = build(Kind::Float);
-        let (mut vs16, enc16, dec16) = build(Kind::BFloat16);
+        let (vs32, enc32, dec32, head32) = build(Dtype::Float32);
+        let (mut vs16, enc16, dec16, head16) = build(Dtype::Bfloat16);
         vs16.copy(&vs32).unwrap();
         let x = Tensor::rand([4, 3, 32, 32], (Kind::Float, Device::Cpu)) - 0.5;
-        let y32 = dec32.forward(&enc32.forward(&x));
-        let y16 = dec16.forward(&enc16.forward(&x));
-        assert_eq!(y16.kind(), Kind::Float);
-        let rel = (&y16 - &y32).norm().double_value(&[]) / y32.norm().double_value(&[]);
-        assert!(rel < 0.05, "relative difference {rel}");
-        assert!(rel > 0.0, "bfloat16 was not used");
-        y16.square().mean(Kind::Float).backward();
+        let (e32, e16) = (enc32.forward(&x), enc16.forward(&x));
+        let (y32, y16) = (dec32.forward(&e32), dec16.forward(&e16));
+        let (v32, v16) = (head32.forward(&e32), head16.forward(&e16));
+        for (name, a, b) in [("decoder", &y16, &y32), ("mlp", &v16, &v32)] {
+            assert_eq!(a.kind(), Kind::Float, "{name}");
+            let rel = (a - b).norm().double_value(&[]) / b.norm().double_value(&[]);
+            assert!(rel < 0.05, "{name}: relative difference {rel}");
+            assert!(rel > 0.0, "{name}: bfloat16 was not used");
+        }
+        (y16.square().mean(Kind::Float) + v16.square().mean(Kind::Float)).backward();
         for (name, w) in vs16.variables() {
             let g = w.grad();
             assert!(g.defined() && g.kind() == Kind::Float, "{name}");

@@ -8,7 +8,7 @@
 use tch::nn::{self, Module};
 use tch::Tensor;
 
-use super::nets::ObsNet;
+use super::nets::{Dense, ObsNet};
 use crate::config::ModelConfig;
 use crate::spec::ObsSpec;
 
@@ -18,29 +18,36 @@ pub struct Odl {
     /// `None` when `f'` shares `f`'s weights (or when there is no difference to take).
     f_prev: Option<ObsNet>,
     difference: bool,
-    fc: nn::Linear,
+    fc: Dense,
     ln: nn::LayerNorm,
 }
 
 impl Odl {
     pub fn new(vs: nn::Path, obs: &ObsSpec, cfg: &ModelConfig) -> Self {
-        let dtype = cfg.conv_dtype.kind();
-        let net = |p: nn::Path| ObsNet::new(p, obs, cfg.cnn_depth, cfg.mlp_units, cfg.mlp_layers, dtype);
+        let net = |p: nn::Path| ObsNet::new(p, obs, cfg);
         let f = net(&vs / "f");
         let difference = cfg.variant.difference_encoder();
         let f_prev = (difference && !cfg.shared_odl_encoder).then(|| net(&vs / "f_prev"));
-        let fc = nn::linear(&vs / "fc", f.out_dim(), cfg.embed, Default::default());
+        let fc = Dense::new(&vs / "fc", f.out_dim(), cfg.embed, true, cfg.dense_dtype.kind());
         let ln = nn::layer_norm(&vs / "ln", vec![cfg.embed], Default::default());
         Odl { f, f_prev, difference, fc, ln }
     }
 
     /// `obs`, `prev_obs`: preprocessed, [B, ...] → `z`: [B, embed].
     pub fn forward(&self, obs: &Tensor, prev_obs: &Tensor) -> Tensor {
-        let features = if self.difference {
-            let f_prev = self.f_prev.as_ref().unwrap_or(&self.f);
-            self.f.forward(obs) - f_prev.forward(prev_obs)
-        } else {
-            self.f.forward(obs)
+        self.embed(obs, self.prev_features(prev_obs).as_ref())
+    }
+
+    /// `f'(o_{t-1})`, which acting computes before `o_t` arrives; `None` without the difference.
+    pub fn prev_features(&self, prev_obs: &Tensor) -> Option<Tensor> {
+        self.difference.then(|| self.f_prev.as_ref().unwrap_or(&self.f).forward(prev_obs))
+    }
+
+    /// `z_t` from `o_t` and [`Odl::prev_features`] of `o_{t-1}`.
+    pub fn embed(&self, obs: &Tensor, prev_features: Option<&Tensor>) -> Tensor {
+        let features = match prev_features {
+            Some(prev) => self.f.forward(obs) - prev,
+            None => self.f.forward(obs),
         };
         features.apply(&self.fc).apply(&self.ln)
     }

@@ -3,8 +3,9 @@
 //! residual `δa_t` (or on `a_t` in the absolute variant: the caller decides what
 //! `input_action` is).
 use tch::nn::{self, Module};
-use tch::Tensor;
+use tch::{Kind, Tensor};
 
+use super::nets::{Dense, Mlp};
 use crate::config::ModelConfig;
 
 /// One time step of the model state for a batch.
@@ -61,16 +62,15 @@ impl State {
 /// the update gate starts biased towards keeping the state.
 #[derive(Debug)]
 struct NormGru {
-    lin: nn::Linear,
+    lin: Dense,
     ln: nn::LayerNorm,
     size: i64,
 }
 
 impl NormGru {
-    fn new(vs: nn::Path, input: i64, size: i64) -> Self {
-        let cfg = nn::LinearConfig { bias: false, ..Default::default() };
+    fn new(vs: nn::Path, input: i64, size: i64, dtype: Kind) -> Self {
         NormGru {
-            lin: nn::linear(&vs / "lin", input + size, 3 * size, cfg),
+            lin: Dense::new(&vs / "lin", input + size, 3 * size, false, dtype),
             ln: nn::layer_norm(&vs / "ln", vec![3 * size], Default::default()),
             size,
         }
@@ -88,11 +88,11 @@ impl NormGru {
 
 #[derive(Debug)]
 pub struct Rssm {
-    img_in: nn::Linear,
+    img_in: Dense,
     img_in_ln: nn::LayerNorm,
     gru: NormGru,
-    prior: crate::model::nets::Mlp,
-    posterior: crate::model::nets::Mlp,
+    prior: Mlp,
+    posterior: Mlp,
     pub deter: i64,
     pub stoch: i64,
     min_std: f64,
@@ -100,13 +100,13 @@ pub struct Rssm {
 
 impl Rssm {
     pub fn new(vs: nn::Path, cfg: &ModelConfig, action_dim: i64) -> Self {
-        let (d, s, u) = (cfg.deter, cfg.stoch, cfg.mlp_units);
+        let (d, s, u, dtype) = (cfg.deter, cfg.stoch, cfg.mlp_units, cfg.dense_dtype.kind());
         Rssm {
-            img_in: nn::linear(&vs / "img_in", s + action_dim, u, Default::default()),
+            img_in: Dense::new(&vs / "img_in", s + action_dim, u, true, dtype),
             img_in_ln: nn::layer_norm(&vs / "img_in_ln", vec![u], Default::default()),
-            gru: NormGru::new(&vs / "gru", u, d),
-            prior: crate::model::nets::Mlp::new(&vs / "prior", d, u, 1, 2 * s),
-            posterior: crate::model::nets::Mlp::new(&vs / "posterior", d + cfg.embed, u, 1, 2 * s),
+            gru: NormGru::new(&vs / "gru", u, d, dtype),
+            prior: Mlp::new(&vs / "prior", d, u, 1, 2 * s, dtype),
+            posterior: Mlp::new(&vs / "posterior", d + cfg.embed, u, 1, 2 * s, dtype),
             deter: d,
             stoch: s,
             min_std: cfg.min_std,
