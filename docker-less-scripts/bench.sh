@@ -2,7 +2,7 @@
 # Every benchmark, one after another: gradient step per preset (and at the DreamerV3
 # reference sizes, in bfloat16 and in float32), the acting forward pass alone,
 # Act latency / throughput over loopback gRPC, the client loop, replay. Run it on an
-# otherwise idle machine; ~10 minutes on 2 cores. The tables go to stdout and to
+# otherwise idle machine; ~15 minutes on 2 cores. The tables go to stdout and to
 # docker-less-scripts/results/bench/bench.md.
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -31,8 +31,13 @@ out=docker-less-scripts/results/bench/bench.md
     echo
     "$bin/bench-act"
     echo
-    echo "## Act over gRPC, throughput, client loop (python -m reswm_client.bench all)"
-    .venv/bin/python -m reswm_client.bench all
+    echo "## Act over gRPC (python -m reswm_client.bench latency), with and without act.poll_us"
+    .venv/bin/python -m reswm_client.bench latency --repeat 5
+    .venv/bin/python -m reswm_client.bench latency --repeat 3 --set act.poll_us=0
+    echo
+    echo "## Throughput and client loop (python -m reswm_client.bench throughput / client-loop)"
+    .venv/bin/python -m reswm_client.bench throughput
+    .venv/bin/python -m reswm_client.bench client-loop
     echo
     echo "## Replay (bench-replay)"
     echo

@@ -1,6 +1,7 @@
 """Benchmarks of the serving path, from the Python client: programs that print tables.
 
     python -m reswm_client.bench latency      # Act p50/p99 over loopback gRPC, alone and while training
+                                              # (--repeat 5: median over 5 servers; --set act.poll_us=0)
     python -m reswm_client.bench throughput   # aggregate actions/s with 1, 8 and 32 concurrent clients
     python -m reswm_client.bench client-loop  # runner steps/s against raw env stepping with rendering
     python -m reswm_client.bench all
@@ -48,10 +49,12 @@ def _time_acts(agent, frames, n: int, end_every: int | None = None) -> list[floa
     return out
 
 
-def latency(preset: str, n: int) -> None:
+def _latency_once(preset: str, n: int, sets: list[str]) -> dict[str, list[float]]:
     # The trainer waits for prefill until an episode is stored, so "alone" means no
     # training at all; then episodes end and an unbounded train ratio keeps it busy.
     args = ["--set", "train.prefill_steps=200", "--set", "train.train_ratio=1e9"]
+    for kv in sets:
+        args += ["--set", kv]
     frames = _frames(32)
     with LocalServer(preset=preset, args=tuple(args)) as server, AgentClient(server.address) as c:
         agent = c.open_session(OBS, ACT)
@@ -69,17 +72,26 @@ def latency(preset: str, n: int) -> None:
             time.sleep(0.1)
         g0 = c.status().gradient_steps
         training = _time_acts(agent, frames, n, end_every=100)
-        st = c.status()
-        assert st.gradient_steps > g0, "the trainer did not train while Act latency was measured"
-    print(f"\n| Act over loopback gRPC, preset {preset}, 64x64x3 uint8, {n} calls | p50 ms | p99 ms |")
+        assert c.status().gradient_steps > g0, "the trainer did not train while Act latency was measured"
+    return {"noop": noop, "alone": alone, "training": training}
+
+
+def latency(preset: str, n: int, repeat: int = 1, sets: list[str] = ()) -> None:
+    """Each repeat starts a fresh server; the table gives the median over repeats of each
+    run's p50 and p99, and their range (this VM's timings drift by tens of percent)."""
+    runs = [_latency_once(preset, n, list(sets)) for _ in range(repeat)]
+    extra = f", {' '.join(sets)}" if sets else ""
+    head = f"{n} calls" if repeat == 1 else f"{n} calls x {repeat} servers, median (range)"
+    print(f"\n| Act over loopback gRPC, preset {preset}{extra}, 64x64x3 uint8, {head} | p50 ms | p99 ms |")
     print("|---|---:|---:|")
-    for label, ms in [
-        ("no-op RPC (grpc.health.v1 Check)", noop),
-        ("Act, trainer idle", alone),
-        (f"Act, trainer running ({st.gradient_steps - g0} gradient steps meanwhile)", training),
+    for key, label in [
+        ("noop", "no-op RPC (grpc.health.v1 Check)"),
+        ("alone", "Act, trainer idle"),
+        ("training", "Act, trainer running"),
     ]:
-        p50, p99 = _pct(ms)
-        print(f"| {label} | {p50:.2f} | {p99:.2f} |")
+        p50s, p99s = zip(*(_pct(r[key]) for r in runs))
+        cell = lambda xs: f"{np.median(xs):.2f}" + (f" ({min(xs):.2f}-{max(xs):.2f})" if repeat > 1 else "")
+        print(f"| {label} | {cell(p50s)} | {cell(p99s)} |")
 
 
 def _client(address: str, steps: int, seed: int, start_at: float, out) -> None:
@@ -160,11 +172,13 @@ def main(argv=None) -> None:
     parser.add_argument("what", choices=["latency", "throughput", "client-loop", "all"])
     parser.add_argument("--preset", default="cpu")
     parser.add_argument("--calls", type=int, default=1000, help="timed Acts per latency row")
+    parser.add_argument("--repeat", type=int, default=1, help="latency: fresh servers to take the median over")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="latency: server config override")
     parser.add_argument("--steps", type=int, default=300, help="Acts per client in the throughput rows")
     parser.add_argument("--loop-steps", type=int, default=1000)
     a = parser.parse_args(argv)
     if a.what in ("latency", "all"):
-        latency(a.preset, a.calls)
+        latency(a.preset, a.calls, a.repeat, a.set)
     if a.what in ("throughput", "all"):
         throughput(a.preset, a.steps)
     if a.what in ("client-loop", "all"):
