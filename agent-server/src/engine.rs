@@ -732,6 +732,42 @@ mod tests {
     use crate::model::ActInput;
     use crate::spec::ObsSpec;
 
+    /// Polling waits for a command that comes soon, and not at all while the trainer
+    /// is inside a gradient step.
+    #[test]
+    fn polling_catches_a_prompt_command_and_yields_to_a_busy_trainer() {
+        let mut cfg = Config::preset("tiny").unwrap();
+        cfg.act.poll_us = 2_000_000;
+        let (trainer, _requests) = TrainerHandle::detached();
+        let engine = Engine {
+            cfg,
+            device: Device::Cpu,
+            acting: None,
+            sessions: HashMap::new(),
+            next_id: 1,
+            replay: Arc::new(Mutex::new(Replay::new(1000))),
+            stats: Arc::new(Stats::default()),
+            mailbox: Arc::new(Mutex::new(None)),
+            trainer,
+            last_reap: Instant::now(),
+        };
+        let (tx, rx) = mpsc::channel();
+        let sender = std::thread::spawn(move || {
+            std::thread::sleep(Duration::from_millis(20));
+            let (reply, _) = oneshot::channel();
+            tx.send(Command::Close { session: 9, reply }).unwrap();
+            tx
+        });
+        let start = Instant::now();
+        assert!(matches!(engine.poll(&rx), Some(Command::Close { session: 9, .. })));
+        assert!(start.elapsed() < Duration::from_millis(1000), "{:?}", start.elapsed());
+        let _tx = sender.join().unwrap();
+        engine.stats.trainer_busy.store(true, Ordering::Relaxed);
+        let start = Instant::now();
+        assert!(engine.poll(&rx).is_none());
+        assert!(start.elapsed() < Duration::from_millis(100), "polled {:?} beside a busy trainer", start.elapsed());
+    }
+
     /// Acting with steps prepared ahead computes what the model's whole acting pass
     /// computes, step after step, and a prepared step is redone when new weights
     /// arrive between two Acts (else step 3 would mix old and new weights).
