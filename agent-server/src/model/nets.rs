@@ -94,13 +94,23 @@ fn conv(x: &Tensor, c: &nn::Conv2D, dtype: Kind) -> Tensor {
     x.to_kind(dtype).conv2d(&w, b.as_ref(), [STRIDE; 2], [PADDING; 2], [1, 1], 1)
 }
 
+/// The bias is added outside the transposed convolution: oneDNN computes a transposed
+/// convolution's bias gradient with its slow reference kernel (~4% of a `cpu` pixel step
+/// in `perf`), a broadcast add's gradient is a plain sum.
 fn deconv(x: &Tensor, c: &nn::ConvTranspose2D, dtype: Kind) -> Tensor {
-    if dtype == Kind::Float {
-        return x.apply(c);
+    let y = x.to_kind(dtype).conv_transpose2d(
+        &c.ws.to_kind(dtype),
+        None::<&Tensor>,
+        [STRIDE; 2],
+        [PADDING; 2],
+        [0, 0],
+        1,
+        [1, 1],
+    );
+    match &c.bs {
+        Some(b) => y + b.to_kind(dtype).view([1, -1, 1, 1]),
+        None => y,
     }
-    let (w, b) = (c.ws.to_kind(dtype), c.bs.as_ref().map(|b| b.to_kind(dtype)));
-    x.to_kind(dtype)
-        .conv_transpose2d(&w, b.as_ref(), [STRIDE; 2], [PADDING; 2], [0, 0], 1, [1, 1])
 }
 
 /// Channel-wise LayerNorm over NCHW, through NHWC.
