@@ -15,6 +15,21 @@ pub mod learn;
 pub mod service;
 pub mod stats;
 
+/// Makes glibc keep freed tensor memory for reuse. By default it hands blocks above a
+/// threshold straight back to the kernel, and a training step frees and reallocates
+/// hundreds of MB of tensors, which then come back as fresh pages: faulted in, zeroed and
+/// charged to the memory cgroup, 17% of a `cpu` pixel step's CPU samples in `perf`. With
+/// blocks up to 32 MiB (glibc's maximum) served from the heap, and the heap trimmed only
+/// past 1 GiB free, that is 7%, for ~5% more peak memory. Call first thing in `main`.
+pub fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only sets allocator parameters; it is called before other threads exist.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
+    }
+}
+
 /// libtorch's RNG is process-global: tests that seed it and expect exact results
 /// hold this lock so that tests running beside them cannot draw from it meanwhile.
 #[cfg(test)]

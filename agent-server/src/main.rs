@@ -79,6 +79,7 @@ struct Args {
 }
 
 fn main() {
+    agent_server::keep_freed_memory();
     // Errors as one readable line (with their causes), not a backtrace.
     if let Err(err) = run() {
         eprintln!("agent-server: error: {err:#}");

@@ -17,6 +17,7 @@ mod flags;
 use flags::{all, arg, percentile};
 
 fn main() -> anyhow::Result<()> {
+    agent_server::keep_freed_memory();
     let preset = arg("--preset", "cpu");
     let iters: usize = arg("--iters", "300").parse()?;
     let cfg = Config::load(&preset, None, &all("--set"))?;

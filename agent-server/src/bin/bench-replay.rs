@@ -20,6 +20,7 @@ fn rss() -> u64 {
 }
 
 fn main() -> anyhow::Result<()> {
+    agent_server::keep_freed_memory();
     let steps: usize = arg("--steps", "20000").parse()?;
     let ep_len: usize = arg("--episode", "500").parse()?;
     let obs = ObsSpec::Pixels { height: 64, width: 64, channels: 3 };

@@ -171,6 +171,7 @@ fn child(name: &str, obs: &str, steps: usize, sets: &[String]) -> anyhow::Result
 }
 
 fn main() -> anyhow::Result<()> {
+    agent_server::keep_freed_memory();
     let steps: usize = arg("--steps", "5").parse()?;
     let sets = all("--set");
     if let Some(one) = all("--wm-parts").first() {

@@ -79,8 +79,12 @@ async fn client(addr: String, k: usize, steps: usize) -> Result<Sent> {
     Ok(sent)
 }
 
-#[tokio::main(flavor = "multi_thread", worker_threads = 2)]
-async fn main() -> Result<()> {
+fn main() -> Result<()> {
+    agent_server::keep_freed_memory();
+    tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?.block_on(run())
+}
+
+async fn run() -> Result<()> {
     let n: usize = arg("--clients", "32").parse()?;
     let steps: usize = arg("--steps", "1000").parse()?;
     let preset = arg("--preset", "cpu");
