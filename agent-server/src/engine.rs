@@ -383,19 +383,6 @@ impl Engine {
     }
 
     fn act_merged(&mut self, items: Vec<(u64, RawObs)>, replies: Vec<(Reply<Vec<ActionOut>>, usize)>) {
-        if replies.len() == 1 {
-            let (reply, _) = replies.into_iter().next().expect("one reply");
-            match self.act(items) {
-                Ok((actions, ahead)) => {
-                    let _ = reply.send(Ok(actions));
-                    self.prepare_ahead(ahead);
-                }
-                Err(e) => {
-                    let _ = reply.send(Err(e));
-                }
-            }
-            return;
-        }
         // Check each call on its own, so one bad call does not fail its neighbours.
         let mut groups = Vec::new();
         let mut rest = items.into_iter();
@@ -408,23 +395,20 @@ impl Engine {
                 }
             }
         }
+        if groups.is_empty() {
+            return;
+        }
         let sizes: Vec<usize> = groups.iter().map(|(_, g)| g.len()).collect();
         let (replies, items): (Vec<_>, Vec<_>) = groups.into_iter().unzip();
         let items: Vec<_> = items.into_iter().flatten().collect();
-        match self.act(items) {
-            Ok((actions, ahead)) => {
-                let mut actions = actions.into_iter();
-                for (reply, n) in replies.into_iter().zip(sizes) {
-                    let _ = reply.send(Ok(actions.by_ref().take(n).collect()));
-                }
-                self.prepare_ahead(ahead);
-            }
-            Err(e) => {
-                for reply in replies {
-                    let _ = reply.send(Err(e.clone()));
-                }
-            }
+        // `gather` merges only calls of sessions not in the batch yet.
+        debug_assert!(unique(&items));
+        let (actions, ahead) = self.act(items);
+        let mut actions = actions.into_iter();
+        for (reply, n) in replies.into_iter().zip(sizes) {
+            let _ = reply.send(Ok(actions.by_ref().take(n).collect()));
         }
+        self.prepare_ahead(ahead);
     }
 
     /// Everything about an `Act` that can be wrong, checked before any state changes.
@@ -466,8 +450,8 @@ impl Engine {
         }
     }
 
-    fn act(&mut self, items: Vec<(u64, RawObs)>) -> Result<(Vec<ActionOut>, Ahead), Error> {
-        self.check_act(&items)?;
+    /// One forward pass for calls that each passed [`Engine::check_act`].
+    fn act(&mut self, items: Vec<(u64, RawObs)>) -> (Vec<ActionOut>, Ahead) {
         self.split_long_episodes(&items);
         let acting = self.acting.as_ref().expect("checked");
         let (spec, model, device) = (&acting.spec, &acting.model, self.device);
@@ -561,7 +545,7 @@ impl Engine {
             ids.push(id);
         }
         let ahead = Ahead { ids, state: out.state, input: out.input, obs: obs_b, version };
-        Ok((replies, ahead))
+        (replies, ahead)
     }
 
     /// Prepares these sessions' next step (see [`Prepared`]) once their replies are out,
