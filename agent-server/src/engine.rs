@@ -194,7 +194,8 @@ impl Engine {
     /// Waits `act.poll_us` for a command without sleeping: on an idle machine a
     /// sleeping thread's wake-up is the largest cost of `Act` after the model itself.
     /// Never while the trainer computes: then the cores are busy anyway, and polling
-    /// would only take time from it and from the clients (measured: Act p50 1.5 → 1.9 ms).
+    /// would only take time from it and from the clients (in a one-off 30 s run of Acts
+    /// beside the trainer, before this check: Act p50 1.5 → 1.9 ms, fewer gradient steps).
     fn poll(&self, rx: &mpsc::Receiver<Command>) -> Option<Command> {
         let until = Instant::now() + Duration::from_micros(self.cfg.act.poll_us);
         while Instant::now() < until && !self.stats.trainer_busy.load(Ordering::Relaxed) {

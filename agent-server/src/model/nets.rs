@@ -5,9 +5,9 @@
 //! Convolutions compute in the model's `conv_dtype`, dense layers in its `dense_dtype`
 //! (bfloat16 or float32), from float32 weights cast per call as autocast does, so the
 //! optimiser, checkpoints and gradients stay float32. With bfloat16, oneDNN runs them on
-//! the CPU's AMX / AVX512-BF16 units: on this project's 2-core VM a 800x400→600 matmul
-//! took 0.49 ms instead of 2.67 ms on one thread. Dense layers gain from it only when they
-//! are wide (README, Speed): at 200 units the casts around the matmul cost what it saves.
+//! the CPU's AMX / AVX512-BF16 units (`bench-act` prints a dense layer's times in both).
+//! Dense layers gain from it only when they are wide (README, Speed): at 200 units the
+//! casts around the matmul cost what it saves.
 use tch::nn::{self, Module};
 use tch::{Kind, Tensor};
 
