@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import multiprocessing as mp
+import os
 import time
 
 import numpy as np
@@ -102,14 +103,24 @@ def _client(address: str, steps: int, seed: int, start_at: float, out) -> None:
         agent.observe(frames[1], 0.0, False, False)
         while time.time() < start_at:
             time.sleep(0.001)
-        t0 = time.perf_counter()
+        t0, cpu0 = time.perf_counter(), time.process_time()
         ms = _time_acts(agent, frames, steps)
-        out.put((steps, time.perf_counter() - t0, ms))
+        out.put((steps, time.perf_counter() - t0, ms, time.process_time() - cpu0))
+
+
+def _cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a process, all its threads (Linux /proc)."""
+    fields = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def throughput(preset: str, steps: int, clients=(1, 8, 32)) -> None:
-    print(f"\n| concurrent clients (processes), preset {preset} | actions / s (all) | vs 1 client | Act p50 ms | Act p99 ms | sessions per forward pass |")
-    print("|---:|---:|---:|---:|---:|---:|")
+    """Beside the rates, the CPU time each step costs the client processes and the server
+    (an Act and its Observe); on a CPU-bound machine ``cores / (client + server)`` is the
+    most actions/s any number of such clients can reach, whatever the batching does."""
+    print(f"\n| concurrent clients (processes), preset {preset} | actions / s (all) | vs 1 client | Act p50 ms | Act p99 ms "
+          f"| sessions per forward pass | client CPU ms / step | server CPU ms / step | CPU-bound ceiling, actions / s ({os.cpu_count()} cores) |")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     base = None
     ctx = mp.get_context("spawn")
     for n in clients:
@@ -122,7 +133,11 @@ def throughput(preset: str, steps: int, clients=(1, 8, 32)) -> None:
             procs = [ctx.Process(target=_client, args=(server.address, steps, k, start_at, out)) for k in range(n)]
             for p in procs:
                 p.start()
+            while time.time() < start_at:
+                time.sleep(0.001)
+            server_cpu = _cpu_seconds(server.proc.pid)
             results = [out.get(timeout=600) for _ in procs]
+            server_cpu = _cpu_seconds(server.proc.pid) - server_cpu
             for p in procs:
                 p.join()
             st = c.status()
@@ -132,7 +147,11 @@ def throughput(preset: str, steps: int, clients=(1, 8, 32)) -> None:
         base = base or rate
         p50, p99 = _pct([m for r in results for m in r[2]])
         batch = st.act_items / max(st.act_forward_passes, 1)
-        print(f"| {n} | {rate:.0f} | {rate / base:.1f}x | {p50:.2f} | {p99:.2f} | {batch:.1f} |")
+        client_ms = sum(r[3] for r in results) / total * 1e3
+        server_ms = server_cpu / total * 1e3
+        ceiling = os.cpu_count() * 1e3 / (client_ms + server_ms)
+        print(f"| {n} | {rate:.0f} | {rate / base:.1f}x | {p50:.2f} | {p99:.2f} | {batch:.1f} "
+              f"| {client_ms:.2f} | {server_ms:.2f} | {ceiling:.0f} |")
 
 
 def client_loop(preset: str, steps: int, env_id: str = "dmc/cartpole-swingup") -> None:
