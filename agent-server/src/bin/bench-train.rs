@@ -5,6 +5,7 @@
 //!   cargo run --release --bin bench-train -- [--presets "tiny cpu dv3-small dv3-default"]
 //!       [--obs pixels,vector] [--steps 5] [--threads 2] [--set key=value ...]
 //!   cargo run --release --bin bench-train -- --wm-parts cpu/pixels   # seconds of fwd+bwd per world-model part
+//!   cargo run --release --bin bench-train -- --norms cpu   # the conv stack's LayerNorm + SiLU, per feature map
 //!
 //! Besides the presets, `dv3-small` and `dv3-default` are the sizes of the DreamerV3
 //! reference figures in issue 6 (laid over `cpu`): deter 200 / 512, MLP units 200 / 512,
@@ -92,6 +93,16 @@ fn setup(name: &str, obs: &str, sets: &[String]) -> anyhow::Result<(Config, EnvS
     Ok((cfg, spec, batch, learner))
 }
 
+/// Seconds per forward + backward of `f`'s output summed, after one warm-up.
+fn fwd_bwd_seconds(steps: usize, f: &dyn Fn() -> tch::Tensor) -> f64 {
+    f().sum(tch::Kind::Float).backward();
+    let start = Instant::now();
+    for _ in 0..steps {
+        f().sum(tch::Kind::Float).backward();
+    }
+    start.elapsed().as_secs_f64() / steps as f64
+}
+
 /// Forward + backward of each part of the world model alone, on one batch: the
 /// profile behind the phase table (`--wm-parts preset/obs`).
 fn wm_parts(name: &str, obs: &str, steps: usize, sets: &[String]) -> anyhow::Result<()> {
@@ -109,14 +120,7 @@ fn wm_parts(name: &str, obs: &str, steps: usize, sets: &[String]) -> anyhow::Res
     let (o, p) = (flat(&batch.obs), flat(&batch.prev_obs));
     let feat_dim = cfg.model.deter + cfg.model.stoch;
     let feat = Tensor::randn([n, feat_dim], (Kind::Float, cfg.device())).set_requires_grad(true);
-    let time = |f: &dyn Fn() -> Tensor| {
-        f().sum(Kind::Float).backward(); // warm-up
-        let start = Instant::now();
-        for _ in 0..steps {
-            f().sum(Kind::Float).backward();
-        }
-        start.elapsed().as_secs_f64() / steps as f64
-    };
+    let time = |f: &dyn Fn() -> tch::Tensor| fwd_bwd_seconds(steps, f);
     let odl = time(&|| m.odl.forward(&o, &p));
     let decoder = time(&|| m.decode(&feat));
     let embed = m.odl.forward(&o, &p).detach().view([b as i64, l as i64, -1]);
@@ -132,6 +136,31 @@ fn wm_parts(name: &str, obs: &str, steps: usize, sets: &[String]) -> anyhow::Res
     });
     let (conv, dense) = (dtype_name(cfg.model.conv_dtype.kind()), dtype_name(cfg.model.dense_dtype.kind()));
     println!("| {name} | {obs} | {conv} / {dense} | {n} | {odl:.3} | {decoder:.3} | {rssm:.3} |");
+    Ok(())
+}
+
+/// Forward + backward of the encoder's channel LayerNorm + SiLU on each of its feature
+/// maps for one batch of frames, beside SiLU alone on the same map: the largest single
+/// term of a pixel step, and how its cost per element depends on the channel count.
+fn norms(name: &str, steps: usize, sets: &[String]) -> anyhow::Result<()> {
+    use agent_server::model::nets::channel_norm;
+    use tch::{nn, Tensor};
+    let cfg = config(name, sets)?;
+    tch::set_num_threads(arg("--threads", "2").parse()?);
+    let (n, kind) = (cfg.train.batch_size * cfg.train.seq_len, cfg.model.conv_dtype.kind());
+    let vs = nn::VarStore::new(cfg.device());
+    let time = |f: &dyn Fn() -> tch::Tensor| fwd_bwd_seconds(steps, f);
+    println!("| {name}, {} frames, {} | channels | map | LayerNorm + SiLU ms | ns / element | SiLU alone (same harness) ms | ns / element |", n, dtype_name(kind));
+    println!("|---|---:|---:|---:|---:|---:|---:|");
+    for i in 0..4 {
+        let (c, side) = (cfg.model.cnn_depth << i, 64 >> (i + 1));
+        let ln = nn::layer_norm(&vs.root() / format!("n{i}"), vec![c], Default::default());
+        // Channels-last strides, as the convolutions hand their outputs over.
+        let x = Tensor::randn([n, side, side, c], (kind, cfg.device())).permute([0, 3, 1, 2]).set_requires_grad(true);
+        let (norm, silu) = (time(&|| channel_norm(x.shallow_clone(), &ln).silu()), time(&|| x.silu()));
+        let per = 1e9 / x.numel() as f64;
+        println!("| | {c} | {side}x{side} | {:.1} | {:.2} | {:.1} | {:.2} |", norm * 1e3, norm * per, silu * 1e3, silu * per);
+    }
     Ok(())
 }
 
@@ -181,6 +210,9 @@ fn main() -> anyhow::Result<()> {
             println!("|---|---|---|---:|---:|---:|---:|");
         }
         return wm_parts(name, obs, steps, &sets);
+    }
+    if let Some(name) = all("--norms").first() {
+        return norms(name, steps, &sets);
     }
     if let Some(one) = all("--child").first() {
         let (name, obs) = one.split_once('/').expect("--child preset/obs");
