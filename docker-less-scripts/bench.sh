@@ -2,7 +2,7 @@
 # Every benchmark, one after another: gradient step per preset (and at the DreamerV3
 # reference sizes, in bfloat16 and in float32), the acting forward pass alone,
 # Act latency / throughput over loopback gRPC, the client loop, replay. Run it on an
-# otherwise idle machine; ~15 minutes on 2 cores. The tables go to stdout and to
+# otherwise idle machine; 7-15 minutes on 2 cores. The tables go to stdout and to
 # docker-less-scripts/results/bench/bench.md.
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
