@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import multiprocessing as mp
 import os
+import pathlib
 import time
 
 import numpy as np
@@ -110,7 +111,7 @@ def _client(address: str, steps: int, seed: int, start_at: float, out) -> None:
 
 def _cpu_seconds(pid: int) -> float:
     """User + system CPU time of a process, all its threads (Linux /proc)."""
-    fields = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
+    fields = pathlib.Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
@@ -118,8 +119,9 @@ def throughput(preset: str, steps: int, clients=(1, 8, 32)) -> None:
     """Beside the rates, the CPU time each step costs the client processes and the server
     (an Act and its Observe); on a CPU-bound machine ``cores / (client + server)`` is the
     most actions/s any number of such clients can reach, whatever the batching does."""
+    cores = len(os.sched_getaffinity(0))
     print(f"\n| concurrent clients (processes), preset {preset} | actions / s (all) | vs 1 client | Act p50 ms | Act p99 ms "
-          f"| sessions per forward pass | client CPU ms / step | server CPU ms / step | CPU-bound ceiling, actions / s ({os.cpu_count()} cores) |")
+          f"| sessions per forward pass | client CPU ms / step | server CPU ms / step | CPU-bound ceiling, actions / s ({cores} cores) |")
     print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     base = None
     ctx = mp.get_context("spawn")
@@ -149,7 +151,7 @@ def throughput(preset: str, steps: int, clients=(1, 8, 32)) -> None:
         batch = st.act_items / max(st.act_forward_passes, 1)
         client_ms = sum(r[3] for r in results) / total * 1e3
         server_ms = server_cpu / total * 1e3
-        ceiling = os.cpu_count() * 1e3 / (client_ms + server_ms)
+        ceiling = cores * 1e3 / (client_ms + server_ms)
         print(f"| {n} | {rate:.0f} | {rate / base:.1f}x | {p50:.2f} | {p99:.2f} | {batch:.1f} "
               f"| {client_ms:.2f} | {server_ms:.2f} | {ceiling:.0f} |")
 
