@@ -139,25 +139,28 @@ fn wm_parts(name: &str, obs: &str, steps: usize, sets: &[String]) -> anyhow::Res
     Ok(())
 }
 
-/// Forward + backward of the encoder's channel LayerNorm + SiLU on each of its feature
-/// maps for one batch of frames, beside SiLU alone on the same map: the largest single
-/// term of a pixel step, and how its cost per element depends on the channel count.
+/// Forward + backward of the conv stack's channel LayerNorm + SiLU on each of the
+/// encoder's feature maps for one batch of frames, beside SiLU alone on the same map
+/// (the harness's own cost): the largest single term of a pixel step, and how its cost
+/// per element depends on the channel count.
 fn norms(name: &str, steps: usize, sets: &[String]) -> anyhow::Result<()> {
-    use agent_server::model::nets::channel_norm;
     use tch::{nn, Tensor};
     let cfg = config(name, sets)?;
     tch::set_num_threads(arg("--threads", "2").parse()?);
     let (n, kind) = (cfg.train.batch_size * cfg.train.seq_len, cfg.model.conv_dtype.kind());
     let vs = nn::VarStore::new(cfg.device());
     let time = |f: &dyn Fn() -> tch::Tensor| fwd_bwd_seconds(steps, f);
-    println!("| {name}, {} frames, {} | channels | map | LayerNorm + SiLU ms | ns / element | SiLU alone (same harness) ms | ns / element |", n, dtype_name(kind));
+    println!(
+        "| {name}, {n} frames, {} | channels | map | LayerNorm + SiLU ms | ns / element | SiLU alone ms | ns / element |",
+        dtype_name(kind)
+    );
     println!("|---|---:|---:|---:|---:|---:|---:|");
     for i in 0..4 {
         let (c, side) = (cfg.model.cnn_depth << i, 64 >> (i + 1));
         let ln = nn::layer_norm(&vs.root() / format!("n{i}"), vec![c], Default::default());
-        // Channels-last strides, as the convolutions hand their outputs over.
-        let x = Tensor::randn([n, side, side, c], (kind, cfg.device())).permute([0, 3, 1, 2]).set_requires_grad(true);
-        let (norm, silu) = (time(&|| channel_norm(x.shallow_clone(), &ln).silu()), time(&|| x.silu()));
+        // NHWC, the layout `nets::channel_norm` normalises in.
+        let x = Tensor::randn([n, side, side, c], (kind, cfg.device())).set_requires_grad(true);
+        let (norm, silu) = (time(&|| x.apply(&ln).silu()), time(&|| x.silu()));
         let per = 1e9 / x.numel() as f64;
         println!("| | {c} | {side}x{side} | {:.1} | {:.2} | {:.1} | {:.2} |", norm * 1e3, norm * per, silu * 1e3, silu * per);
     }

@@ -114,7 +114,7 @@ fn deconv(x: &Tensor, c: &nn::ConvTranspose2D, dtype: Kind) -> Tensor {
 }
 
 /// Channel-wise LayerNorm over NCHW, through NHWC.
-pub fn channel_norm(x: Tensor, ln: &nn::LayerNorm) -> Tensor {
+fn channel_norm(x: Tensor, ln: &nn::LayerNorm) -> Tensor {
     x.permute([0, 2, 3, 1]).apply(ln).permute([0, 3, 1, 2])
 }
 
