@@ -15,7 +15,7 @@ use tch::{Device, Kind, Tensor};
 
 #[path = "common/flags.rs"]
 mod flags;
-use flags::{all, arg, percentile};
+use flags::{all, arg, dtype_name, percentile};
 
 fn main() -> anyhow::Result<()> {
     agent_server::keep_freed_memory();
@@ -106,7 +106,6 @@ fn matmuls(iters: usize) {
     }
 }
 
-
 /// Milliseconds per call of `f` under `no_grad`, sorted, after 20 warm-up calls.
 fn time(iters: usize, f: impl Fn() -> ActOutput) -> Vec<f64> {
     let mut times = Vec::with_capacity(iters);
@@ -123,6 +122,5 @@ fn time(iters: usize, f: impl Fn() -> ActOutput) -> Vec<f64> {
 }
 
 fn dtypes(cfg: &Config) -> String {
-    let name = |k: Kind| if k == Kind::BFloat16 { "bf16" } else { "f32" };
-    format!("{} / {}", name(cfg.model.conv_dtype.kind()), name(cfg.model.dense_dtype.kind()))
+    format!("{} / {}", dtype_name(cfg.model.conv_dtype.kind()), dtype_name(cfg.model.dense_dtype.kind()))
 }

@@ -21,7 +21,7 @@ use agent_server::spec::{ActionSpace, EnvSpec, ObsSpec};
 
 #[path = "common/flags.rs"]
 mod flags;
-use flags::{all, arg, has};
+use flags::{all, arg, dtype_name, has};
 
 /// A preset name, or one of the DreamerV3 reference sizes, as a config.
 fn config(name: &str, sets: &[String]) -> anyhow::Result<Config> {
@@ -256,12 +256,4 @@ fn main() -> anyhow::Result<()> {
         }
     }
     Ok(())
-}
-
-fn dtype_name(kind: tch::Kind) -> &'static str {
-    if kind == tch::Kind::BFloat16 {
-        "bf16"
-    } else {
-        "f32"
-    }
 }

@@ -1,4 +1,4 @@
-//! Command-line helpers the benchmark binaries share; each includes this file with
+//! Helpers the benchmark binaries share (flags, percentiles, dtype names); each includes this file with
 //! `#[path = "common/flags.rs"] mod flags;` (not every binary uses every helper).
 #![allow(dead_code)]
 
@@ -22,4 +22,13 @@ pub fn has(name: &str) -> bool {
 /// The `p`-quantile (0..=1) of ascending `sorted`, nearest rank.
 pub fn percentile(sorted: &[f64], p: f64) -> f64 {
     sorted[((sorted.len() - 1) as f64 * p).round() as usize]
+}
+
+/// How the tables name what a layer computes in.
+pub fn dtype_name(kind: tch::Kind) -> &'static str {
+    if kind == tch::Kind::BFloat16 {
+        "bf16"
+    } else {
+        "f32"
+    }
 }
