@@ -8,7 +8,7 @@ set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
 bash docker-less-scripts/setup.sh >&2
-cargo build --release --quiet -p agent-server --bins
+cargo build --release --quiet -p agent-server -p reswm-bench --bins
 bin="${CARGO_TARGET_DIR:-$root/target}/release"
 export RESWM_SERVER_BIN="$bin/agent-server"
 mkdir -p docker-less-scripts/results/bench
@@ -26,10 +26,6 @@ out=docker-less-scripts/results/bench/bench.md
     echo "The DreamerV3 reference sizes in float32 throughout:"
     echo
     "$bin/bench-train" --presets "dv3-small dv3-default" --obs pixels --steps 3 --set 'model.conv_dtype="float32"' --set 'model.dense_dtype="float32"' | head -4
-    echo
-    echo "## The conv stack's channel LayerNorm + SiLU per feature map (bench-train --norms cpu)"
-    echo
-    "$bin/bench-train" --norms cpu --steps 5
     echo
     echo "## Acting forward pass alone (bench-act, act.threads)"
     echo

@@ -214,10 +214,8 @@ impl Config {
         }
         value.insert("preset".into(), toml::Value::String(presets.to_string()));
         if let Some(path) = overlay {
-            let text = std::fs::read_to_string(path)
-                .with_context(|| format!("reading config {}", path.display()))?;
-            let over: toml::Table =
-                toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+            let text = std::fs::read_to_string(path).with_context(|| format!("reading config {}", path.display()))?;
+            let over: toml::Table = toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
             merge(&mut value, over);
         }
         for set in sets {
@@ -264,7 +262,7 @@ impl Config {
                 bail!("{name} must be in [0, 1], got {v}");
             }
         }
-        if !(t.residual_sigma > 0.0) {
+        if t.residual_sigma.is_nan() || t.residual_sigma <= 0.0 {
             bail!("train.residual_sigma must be > 0, got {}", t.residual_sigma);
         }
         if !["cpu", "cuda", "auto"].contains(&self.device.as_str()) {

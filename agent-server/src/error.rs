@@ -10,8 +10,6 @@ pub enum Error {
     #[error("{0}")]
     FailedPrecondition(String),
     #[error("{0}")]
-    ResourceExhausted(String),
-    #[error("{0}")]
     Internal(String),
     #[error("server is shutting down")]
     ShuttingDown,
@@ -24,6 +22,14 @@ impl Error {
     pub fn precondition(msg: impl Into<String>) -> Self {
         Error::FailedPrecondition(msg.into())
     }
+
+    /// Names the session a bad argument came from.
+    pub fn for_session(self, id: u64) -> Self {
+        match self {
+            Error::InvalidArgument(m) => Error::InvalidArgument(format!("session {id}: {m}")),
+            other => other,
+        }
+    }
 }
 
 impl From<Error> for Status {
@@ -32,7 +38,6 @@ impl From<Error> for Status {
             Error::InvalidArgument(_) => Code::InvalidArgument,
             Error::NotFound(_) => Code::NotFound,
             Error::FailedPrecondition(_) => Code::FailedPrecondition,
-            Error::ResourceExhausted(_) => Code::ResourceExhausted,
             Error::Internal(_) => Code::Internal,
             Error::ShuttingDown => Code::Unavailable,
         };

@@ -1,26 +1,31 @@
 //! ResWM agent server: a gRPC service that acts with, stores data for and trains a
 //! residual-action world model.
+pub mod agent;
 pub mod auth;
+pub mod checkpoint;
 pub mod config;
+pub mod engine;
 pub mod error;
+pub mod learn;
 pub mod model;
+pub mod publish;
+pub mod rng;
+pub mod server;
+pub mod service;
 pub mod spec;
+pub mod stats;
 
 /// Generated from proto/reswm/v1/agent.proto.
 pub mod pb {
     tonic::include_proto!("reswm.v1");
 }
-pub mod engine;
-pub mod learn;
-pub mod service;
-pub mod stats;
 
 /// Makes glibc keep freed tensor memory for reuse. By default it hands blocks above a
 /// threshold straight back to the kernel, and a training step frees and reallocates
 /// hundreds of MB of tensors, which then come back as fresh pages: faulted in, zeroed and
-/// charged to the memory cgroup, 17% of a `cpu` pixel step's CPU samples in `perf`. With
-/// blocks up to 32 MiB (glibc's maximum) served from the heap, and the heap trimmed only
-/// past 1 GiB free, that is 7%, for ~5% more peak memory. Call first thing in `main`.
+/// charged to the memory cgroup, a large share of a pixel step's CPU time (README, Speed).
+/// Blocks up to 32 MiB (glibc's maximum) are served from the heap, and the heap is trimmed
+/// only past 1 GiB free. Call first thing in `main`.
 pub fn keep_freed_memory() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     // SAFETY: mallopt only sets allocator parameters; it is called before other threads exist.

@@ -1,20 +1,13 @@
 //! `agent-server`: serves one ResWM agent over gRPC.
 use std::net::SocketAddr;
 use std::path::PathBuf;
-use std::sync::Arc;
 
 use anyhow::{bail, Context, Result};
 use clap::Parser;
-use tonic::service::interceptor::InterceptedService;
-use tonic::transport::Server;
 
 use agent_server::auth;
 use agent_server::config::Config;
-use agent_server::learn::learner::Learner;
-use agent_server::pb::agent_server::AgentServer;
-use agent_server::pb::TrainerState;
-use agent_server::service::AgentService;
-use agent_server::stats::Stats;
+use agent_server::server::{self, Options};
 
 /// gRPC agent server holding a ResWM (residual-action world model) agent.
 ///
@@ -69,7 +62,8 @@ struct Args {
     device: Option<String>,
 
     /// Folder for checkpoints. If it holds one, the server resumes from it (weights,
-    /// optimiser state, counters; replay is not saved). A final one is written at exit.
+    /// optimiser state, return normaliser, sampler, counters; replay is not saved). A
+    /// final one is written at exit.
     #[arg(long)]
     checkpoint_dir: Option<PathBuf>,
 
@@ -89,9 +83,7 @@ fn main() {
 
 fn run() -> Result<()> {
     tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
-        )
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
         .with_writer(std::io::stderr)
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
@@ -126,85 +118,19 @@ fn run() -> Result<()> {
     }
     tracing::info!("config:\n{}", cfg.to_toml());
 
-    let runtime = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-        .context("tokio runtime")?;
-    let limits = Limits { max_message_bytes: args.max_message_bytes, token };
-    runtime.block_on(serve(args.addr, cfg, args.checkpoint_dir, limits))
-}
-
-struct Limits {
-    max_message_bytes: usize,
-    token: Option<String>,
-}
-
-async fn serve(addr: SocketAddr, cfg: Config, checkpoint_dir: Option<PathBuf>, limits: Limits) -> Result<()> {
-    let stats = Arc::new(Stats::default());
-    let resumed = match checkpoint_dir.as_deref().map(Learner::latest).transpose()?.flatten() {
-        Some(path) => {
-            let (learner, counters) =
-                Learner::load(&path, &cfg).with_context(|| format!("resuming from {}", path.display()))?;
-            tracing::info!("resuming from {}: {counters:?}", path.display());
-            stats.restore(&counters);
-            Some((learner, counters))
-        }
-        None => None,
-    };
-    let (service, running) = AgentService::start(&cfg, stats.clone(), checkpoint_dir, resumed);
-    let (health, health_service) = tonic_health::server::health_reporter();
-    tokio::spawn(report_health(health, stats));
-
-    // Handlers first: a supervisor may send SIGTERM as soon as it reads "listening on",
-    // and a signal that arrives before tokio has a listener for it would be lost (or kill
-    // the process without its final checkpoint).
-    let shutdown = shutdown_signal()?;
-    let listener = tokio::net::TcpListener::bind(addr).await.with_context(|| format!("binding {addr}"))?;
-    let local = listener.local_addr()?;
-    // Tests and scripts wait for this exact line.
-    tracing::info!("listening on {local}");
-    Server::builder()
-        // Health stays open to probes without the token; it tells only SERVING or not.
-        .add_service(health_service)
-        .add_service(InterceptedService::new(
-            AgentServer::new(service).max_decoding_message_size(limits.max_message_bytes),
-            auth::CheckToken::new(limits.token),
-        ))
-        .serve_with_incoming_shutdown(incoming(listener), shutdown)
-        .await?;
-    tracing::info!("shutting down: joining the trainer");
-    // The service (and with it the engine's last handle) is gone once serve returns.
-    running.join().ok();
-    tracing::info!("trainer joined; bye");
-    Ok(())
-}
-
-/// Standard gRPC health (grpc.health.v1): SERVING for "" and "reswm.v1.Agent" while the
-/// trainer is alive, NOT_SERVING once it has failed (acting still answers, but a run
-/// whose training stopped should not look healthy to a probe).
-async fn report_health(health: tonic_health::server::HealthReporter, stats: Arc<Stats>) {
-    use tonic_health::ServingStatus;
-    let mut last = None;
-    let mut tick = tokio::time::interval(std::time::Duration::from_millis(250));
-    loop {
-        tick.tick().await;
-        let status = match stats.trainer().state {
-            TrainerState::Failed => ServingStatus::NotServing,
-            _ => ServingStatus::Serving,
-        };
-        if last != Some(status) {
-            health.set_service_status("", status).await;
-            health.set_service_status(<AgentServer<AgentService> as tonic::server::NamedService>::NAME, status).await;
-            last = Some(status);
-        }
-    }
-}
-
-/// Accepted connections with TCP_NODELAY: without it, a reply's small second write
-/// waits for the client's delayed ACK, about 40 ms on Linux, in ~1% of calls.
-fn incoming(listener: tokio::net::TcpListener) -> tonic::transport::server::TcpIncoming {
-    tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true))
+    let options =
+        Options { cfg, checkpoint_dir: args.checkpoint_dir, token, max_message_bytes: args.max_message_bytes };
+    let runtime =
+        tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().context("tokio runtime")?;
+    runtime.block_on(async {
+        // Handlers first: a supervisor may send SIGTERM as soon as it reads "listening on",
+        // and a signal that arrives before tokio listens for it would be lost (or kill the
+        // process without its final checkpoint).
+        let shutdown = shutdown_signal()?;
+        let listener =
+            tokio::net::TcpListener::bind(args.addr).await.with_context(|| format!("binding {}", args.addr))?;
+        server::run(listener, options, shutdown).await
+    })
 }
 
 /// Resolves at SIGTERM or SIGINT; both are registered before this returns.

@@ -1,19 +1,17 @@
 //! The gRPC service: turns wire messages into engine commands and back. Structural
 //! checks happen here; everything that needs the spec or a session, in the engine.
-use std::path::PathBuf;
-use std::sync::{Arc, Mutex};
-use std::thread::JoinHandle;
+use std::sync::Arc;
 
 use tonic::{Request, Response, Status};
 
+use crate::checkpoint;
 use crate::config::Config;
-use crate::engine::{Command, Engine, EngineHandle, RawObs, TransitionIn};
+use crate::engine::{Command, EngineHandle, TransitionIn};
 use crate::error::Error;
-use crate::learn::learner::{Counters, Learner};
-use crate::learn::replay::Replay;
-use crate::learn::trainer::{Request as TrainerRequest, Trainer, TrainerHandle};
+use crate::learn::limiter::Limiter;
+use crate::learn::trainer::{Request as TrainerRequest, TrainerHandle};
 use crate::pb::{self, agent_server::Agent};
-use crate::spec::EnvSpec;
+use crate::spec::{EnvSpec, RawObs};
 use crate::stats::Stats;
 
 pub struct AgentService {
@@ -21,48 +19,20 @@ pub struct AgentService {
     trainer: TrainerHandle,
     stats: Arc<Stats>,
     cfg: Config,
-}
-
-/// The threads behind a service and the replay store they share.
-pub struct Running {
-    pub replay: Arc<Mutex<Replay>>,
-    trainer: Trainer,
-    acting: JoinHandle<()>,
-}
-
-impl Running {
-    /// Stops the trainer (writing its final checkpoint where configured) and waits for
-    /// both threads; call it once the service is dropped, which closes the engine's
-    /// channel. Errs if the acting thread panicked.
-    pub fn join(self) -> std::thread::Result<()> {
-        self.trainer.join();
-        self.acting.join()
-    }
+    limiter: Limiter,
+    agent: &'static str,
 }
 
 impl AgentService {
-    pub fn new(engine: EngineHandle, trainer: TrainerHandle, stats: Arc<Stats>, cfg: Config) -> Self {
-        AgentService { engine, trainer, stats, cfg }
-    }
-
-    /// Starts the trainer and the acting engine over one replay store and weight
-    /// mailbox. `resumed` is a checkpoint loaded for `cfg`, whose counters are already
-    /// in `stats`: the trainer continues it and acting starts from its weights.
-    pub fn start(
-        cfg: &Config,
+    pub fn new(
+        engine: EngineHandle,
+        trainer: TrainerHandle,
         stats: Arc<Stats>,
-        checkpoint_dir: Option<PathBuf>,
-        resumed: Option<(Learner, Counters)>,
-    ) -> (AgentService, Running) {
-        let replay = Arc::new(Mutex::new(Replay::new(cfg.replay.capacity_steps)));
-        let mailbox = Arc::new(Mutex::new(None));
-        let acting_start = resumed.as_ref().map(|(l, c)| (l.spec.clone(), l.snapshot(c.model_version)));
-        let (trainer, handle) =
-            Trainer::spawn(cfg.clone(), checkpoint_dir, resumed, replay.clone(), stats.clone(), mailbox.clone());
-        let (engine, acting) =
-            Engine::spawn(cfg.clone(), replay.clone(), stats.clone(), mailbox, handle.clone(), acting_start);
-        let service = AgentService::new(engine, handle, stats, cfg.clone());
-        (service, Running { replay, trainer, acting })
+        cfg: Config,
+        agent: &'static str,
+    ) -> Self {
+        let limiter = Limiter::new(&cfg.train);
+        AgentService { engine, trainer, stats, cfg, limiter, agent }
     }
 }
 
@@ -162,11 +132,12 @@ impl Agent for AgentService {
     async fn status(&self, _: Request<pb::StatusRequest>) -> Result<Response<pb::StatusReply>, Status> {
         let s = &self.stats;
         let trainer = s.trainer();
+        let (ingested, gradient_steps) = (Stats::get(&s.steps_ingested), Stats::get(&s.gradient_steps));
         let spec = s.spec.lock().expect("stats lock").as_ref().map(pb::EnvSpec::from);
         Ok(Response::new(pb::StatusReply {
             model_version: Stats::get(&s.model_version),
-            steps_ingested: Stats::get(&s.steps_ingested),
-            gradient_steps: Stats::get(&s.gradient_steps),
+            steps_ingested: ingested,
+            gradient_steps,
             trainer_state: trainer.state as i32,
             trainer_message: trainer.message,
             episodes_stored: Stats::get(&s.episodes_stored),
@@ -183,6 +154,9 @@ impl Agent for AgentService {
             act_forward_passes: Stats::get(&s.act_forward_passes),
             act_items: Stats::get(&s.act_items),
             sessions_reclaimed: Stats::get(&s.sessions_reclaimed),
+            agent: self.agent.to_string(),
+            gradient_steps_due: self.limiter.due(ingested),
+            trainer_behind: self.limiter.trainer_behind(ingested, gradient_steps),
         }))
     }
 
@@ -204,7 +178,7 @@ impl Agent for AgentService {
             return Err(Error::invalid("path is empty").into());
         }
         // A --checkpoint-dir stands for its latest checkpoint.
-        let path = match Learner::latest(&path) {
+        let path = match checkpoint::latest(&path) {
             Ok(Some(latest)) => latest,
             _ => path,
         };

@@ -1,7 +1,10 @@
-//! The env spec as the server uses it, converted from (and back to) the wire type.
+//! The env spec as the server uses it, converted from (and back to) the wire type: what
+//! an observation must look like (checked on every call) and how the policy's action
+//! becomes the env's.
 use std::fmt;
 
 use serde::{Deserialize, Serialize};
+use tch::{Device, Tensor};
 
 use crate::error::Error;
 use crate::pb;
@@ -45,7 +48,92 @@ impl ObsSpec {
     }
 }
 
+/// One observation as it came off the wire, not yet checked against the spec.
+#[derive(Debug)]
+pub struct RawObs {
+    pub shape: Vec<u32>,
+    pub uint8: Vec<u8>,
+    pub float: Vec<f32>,
+}
+
+impl ObsSpec {
+    /// Checks an observation's shape, dtype, length and values.
+    pub fn check(&self, obs: &RawObs) -> Result<(), Error> {
+        let want = self.shape();
+        if obs.shape != want {
+            return Err(Error::invalid(format!("observation shape must be {want:?}, got {:?}", obs.shape)));
+        }
+        let n = self.numel();
+        match self {
+            ObsSpec::Pixels { .. } => {
+                if !obs.float.is_empty() {
+                    return Err(Error::invalid("observation must be uint8 (uint8_data), got float_data"));
+                }
+                if obs.uint8.len() != n {
+                    return Err(Error::invalid(format!(
+                        "observation must have {n} bytes for shape {want:?}, got {}",
+                        obs.uint8.len()
+                    )));
+                }
+            }
+            ObsSpec::Vector { .. } => {
+                if !obs.uint8.is_empty() {
+                    return Err(Error::invalid("observation must be float32 (float_data), got uint8_data"));
+                }
+                if obs.float.len() != n {
+                    return Err(Error::invalid(format!(
+                        "observation must have {n} floats for shape {want:?}, got {}",
+                        obs.float.len()
+                    )));
+                }
+                if let Some(i) = obs.float.iter().position(|x| !x.is_finite()) {
+                    return Err(Error::invalid(format!(
+                        "observation values must be finite, got {} at index {i}",
+                        obs.float[i]
+                    )));
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// A checked observation as a [1, ...] tensor on `device`.
+    pub fn tensor(&self, obs: &RawObs, device: Device) -> Tensor {
+        let mut shape = vec![1i64];
+        shape.extend(self.shape().iter().map(|&d| d as i64));
+        let t = match self {
+            ObsSpec::Pixels { .. } => Tensor::from_slice(&obs.uint8),
+            ObsSpec::Vector { .. } => Tensor::from_slice(&obs.float),
+        };
+        t.view(shape.as_slice()).to_device(device)
+    }
+}
+
+/// An action as the env takes it.
+#[derive(Debug, Clone, PartialEq)]
+pub enum EnvAction {
+    Box(Vec<f32>),
+    Discrete(u32),
+}
+
 impl ActionSpace {
+    /// The env's action for the policy's `a_t`: a box action in [-1, 1] mapped affinely
+    /// onto the bounds, per dimension; a one-hot action's index.
+    pub fn env_action(&self, action: &[f32]) -> EnvAction {
+        match self {
+            ActionSpace::Box { low, high } => EnvAction::Box(
+                action
+                    .iter()
+                    .zip(low.iter().zip(high))
+                    .map(|(a, (l, h))| l + (a.clamp(-1.0, 1.0) + 1.0) * 0.5 * (h - l))
+                    .collect(),
+            ),
+            ActionSpace::Discrete { .. } => {
+                EnvAction::Discrete(action.iter().position(|&x| x > 0.5).unwrap_or(0) as u32)
+            }
+        }
+    }
+
     /// Width of the policy's action (and residual) vector.
     pub fn dim(&self) -> i64 {
         match self {
@@ -63,12 +151,9 @@ impl TryFrom<&pb::EnvSpec> for EnvSpec {
     type Error = Error;
 
     fn try_from(spec: &pb::EnvSpec) -> Result<Self, Error> {
-        let obs = spec
-            .observation
-            .as_ref()
-            .ok_or_else(|| Error::invalid("spec.observation is missing"))?;
+        let obs = spec.observation.as_ref().ok_or_else(|| Error::invalid("spec.observation is missing"))?;
         let shape: Vec<i64> = obs.shape.iter().map(|&d| d as i64).collect();
-        if shape.iter().any(|&d| d == 0) {
+        if shape.contains(&0) {
             return Err(Error::invalid(format!("spec.observation.shape has a zero: {shape:?}")));
         }
         let obs = match (pb::DType::try_from(obs.dtype), shape.as_slice()) {
@@ -116,10 +201,7 @@ impl TryFrom<&pb::EnvSpec> for EnvSpec {
             }
             Some(pb::env_spec::ActionSpace::Discrete(d)) => {
                 if !(2..=1024).contains(&d.n) {
-                    return Err(Error::invalid(format!(
-                        "discrete action space needs 2 to 1024 actions, got {}",
-                        d.n
-                    )));
+                    return Err(Error::invalid(format!("discrete action space needs 2 to 1024 actions, got {}", d.n)));
                 }
                 ActionSpace::Discrete { n: d.n as i64 }
             }
@@ -139,9 +221,7 @@ impl From<&EnvSpec> for pb::EnvSpec {
             ActionSpace::Box { low, high } => {
                 pb::env_spec::ActionSpace::Box(pb::BoxSpace { low: low.clone(), high: high.clone() })
             }
-            ActionSpace::Discrete { n } => {
-                pb::env_spec::ActionSpace::Discrete(pb::DiscreteSpace { n: *n as u32 })
-            }
+            ActionSpace::Discrete { n } => pb::env_spec::ActionSpace::Discrete(pb::DiscreteSpace { n: *n as u32 }),
         };
         pb::EnvSpec {
             observation: Some(pb::ObservationSpec { shape: spec.obs.shape(), dtype: dtype as i32 }),
@@ -159,6 +239,40 @@ impl fmt::Display for EnvSpec {
         match &self.action {
             ActionSpace::Box { low, high } => write!(f, ", action box low {low:?} high {high:?}"),
             ActionSpace::Discrete { n } => write!(f, ", action discrete n={n}"),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn box_mapping_hits_the_bounds_and_one_hot_gives_its_index() {
+        let space = ActionSpace::Box { low: vec![-2.0, 0.0, 1.0], high: vec![2.0, 10.0, 3.0] };
+        assert_eq!(space.env_action(&[-1.0, 1.0, 0.0]), EnvAction::Box(vec![-2.0, 10.0, 2.0]));
+        assert_eq!(space.env_action(&[-3.0, 2.0, 0.0]), EnvAction::Box(vec![-2.0, 10.0, 2.0]), "clamped");
+        let space = ActionSpace::Discrete { n: 3 };
+        assert_eq!(space.env_action(&[0.0, 0.0, 1.0]), EnvAction::Discrete(2));
+    }
+
+    #[test]
+    fn observations_are_checked_for_shape_dtype_length_and_values() {
+        let pixels = ObsSpec::Pixels { height: 16, width: 16, channels: 1 };
+        let vector = ObsSpec::Vector { dim: 2 };
+        let raw = |shape: Vec<u32>, uint8: Vec<u8>, float: Vec<f32>| RawObs { shape, uint8, float };
+        assert!(pixels.check(&raw(vec![16, 16, 1], vec![0; 256], vec![])).is_ok());
+        assert!(vector.check(&raw(vec![2], vec![], vec![0.5, -1.0])).is_ok());
+        for (spec, obs, says) in [
+            (&pixels, raw(vec![16, 16, 3], vec![0; 768], vec![]), "shape must be [16, 16, 1]"),
+            (&pixels, raw(vec![16, 16, 1], vec![], vec![0.0; 256]), "must be uint8"),
+            (&pixels, raw(vec![16, 16, 1], vec![0; 255], vec![]), "must have 256 bytes"),
+            (&vector, raw(vec![2], vec![1, 2], vec![]), "must be float32"),
+            (&vector, raw(vec![2], vec![], vec![0.0]), "must have 2 floats"),
+            (&vector, raw(vec![2], vec![], vec![0.0, f32::NAN]), "finite, got NaN at index 1"),
+        ] {
+            let err = spec.check(&obs).unwrap_err();
+            assert!(matches!(&err, Error::InvalidArgument(m) if m.contains(says)), "{err} lacks {says:?}");
         }
     }
 }

@@ -1,9 +1,10 @@
-//! Counters shared by the service, the acting engine and the trainer. Status
-//! reads them without waiting on either thread.
+//! Metrics shared by the service, the acting engine and the trainer. Status reads them
+//! without waiting on either thread.
 use std::collections::BTreeMap;
-use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicU32, AtomicU64, Ordering};
 use std::sync::Mutex;
 
+use crate::checkpoint::{Component, State};
 use crate::pb::TrainerState;
 use crate::spec::EnvSpec;
 
@@ -14,8 +15,6 @@ pub struct Stats {
     pub replayed_steps: AtomicU64,
     /// Version of the weights the acting path uses now.
     pub model_version: AtomicU64,
-    /// Newest version the trainer has published (acting may not have taken it yet).
-    pub published_version: AtomicU64,
     pub open_sessions: AtomicU32,
     pub episodes_stored: AtomicU64,
     pub replay_steps: AtomicU64,
@@ -24,8 +23,6 @@ pub struct Stats {
     pub act_items: AtomicU64,
     /// Sessions closed because no call named them for `act.session_idle_s`.
     pub sessions_reclaimed: AtomicU64,
-    /// The trainer is inside a gradient step (the acting thread then never polls).
-    pub trainer_busy: AtomicBool,
     pub trainer: Mutex<TrainerStatus>,
     pub spec: Mutex<Option<EnvSpec>>,
 }
@@ -62,13 +59,22 @@ impl Stats {
         self.trainer.lock().expect("stats lock").clone()
     }
 
+    /// The counters a checkpoint keeps; `model_version` is the newest published one.
+    pub fn counters(&self, model_version: u64) -> Counters {
+        Counters {
+            gradient_steps: Self::get(&self.gradient_steps),
+            model_version,
+            steps_ingested: Self::get(&self.steps_ingested),
+            replayed_steps: Self::get(&self.replayed_steps),
+        }
+    }
+
     /// Counters of a resumed run.
-    pub fn restore(&self, c: &crate::learn::learner::Counters) {
+    pub fn restore(&self, c: &Counters) {
         self.steps_ingested.store(c.steps_ingested, Ordering::SeqCst);
         self.gradient_steps.store(c.gradient_steps, Ordering::SeqCst);
         self.replayed_steps.store(c.replayed_steps, Ordering::SeqCst);
         self.model_version.store(c.model_version, Ordering::SeqCst);
-        self.published_version.store(c.model_version, Ordering::SeqCst);
     }
 
     /// Replayed steps per ingested env step, so far.
@@ -79,5 +85,45 @@ impl Stats {
         } else {
             Self::get(&self.replayed_steps) as f64 / ingested as f64
         }
+    }
+}
+
+/// Where a run stands: what a resumed run continues from.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Counters {
+    pub gradient_steps: u64,
+    pub model_version: u64,
+    pub steps_ingested: u64,
+    pub replayed_steps: u64,
+}
+
+impl Component for Counters {
+    fn save(&self, state: &mut State) -> anyhow::Result<()> {
+        for (key, v) in self.fields() {
+            state.put(key, i64::try_from(v)?)?;
+        }
+        Ok(())
+    }
+
+    fn load(&mut self, state: &State) -> anyhow::Result<()> {
+        let get = |key: &str| -> anyhow::Result<u64> { Ok(u64::try_from(state.get::<i64>(key)?)?) };
+        *self = Counters {
+            gradient_steps: get("gradient_steps")?,
+            model_version: get("model_version")?,
+            steps_ingested: get("steps_ingested")?,
+            replayed_steps: get("replayed_steps")?,
+        };
+        Ok(())
+    }
+}
+
+impl Counters {
+    fn fields(&self) -> [(&'static str, u64); 4] {
+        [
+            ("gradient_steps", self.gradient_steps),
+            ("model_version", self.model_version),
+            ("steps_ingested", self.steps_ingested),
+            ("replayed_steps", self.replayed_steps),
+        ]
     }
 }

@@ -1,15 +1,14 @@
 //! Property test of the request handlers: thousands of random, mostly malformed
-//! requests (seeded, so a failure replays) go through the real service, engine and
-//! trainer in-process. Every answer must be a success or a client-error code (never
+//! requests (seeded, so a failure replays) go over gRPC through the real server, the one
+//! `agent-server` runs, in-process. Every answer must be a success or a client-error code (never
 //! INTERNAL, UNKNOWN or UNAVAILABLE, which a panic or a dead thread would give), and
 //! a well-behaved session beside them must keep working and lose no step.
-use std::sync::Arc;
+mod common;
 
 use agent_server::config::Config;
-use agent_server::learn::replay::Rng;
-use agent_server::pb::{self, agent_server::Agent};
-use agent_server::service::AgentService;
-use agent_server::stats::Stats;
+use agent_server::pb;
+use agent_server::rng::Rng;
+use agent_server::server::Options;
 use tonic::{Code, Request};
 
 const CLIENT_ERRORS: &[Code] = &[Code::InvalidArgument, Code::NotFound, Code::FailedPrecondition, Code::OutOfRange];
@@ -56,7 +55,11 @@ fn random_obs(rng: &mut Rng) -> Option<pb::Observation> {
             uint8_data: vec![0; rng.below(20) as usize],
             float_data: (0..rng.below(6)).map(|_| float(rng)).collect(),
         }),
-        _ => Some(pb::Observation { shape: vec![3], uint8_data: vec![], float_data: (0..3).map(|_| float(rng)).collect() }),
+        _ => Some(pb::Observation {
+            shape: vec![3],
+            uint8_data: vec![],
+            float_data: (0..3).map(|_| float(rng)).collect(),
+        }),
     }
 }
 
@@ -74,7 +77,8 @@ fn check<T>(what: &str, r: Result<tonic::Response<T>, tonic::Status>) -> Option<
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn random_requests_get_client_errors_and_a_good_session_keeps_working() {
     let cfg = Config::load("tiny", None, &["train.prefill_steps=32".into()]).unwrap();
-    let (svc, running) = AgentService::start(&cfg, Arc::new(Stats::default()), None, None);
+    let server = common::start(Options::new(cfg)).await;
+    let mut svc = server.client().await;
 
     // The good session opens first, so the server's model is for its spec.
     let open = |spec, eval| Request::new(pb::OpenSessionRequest { spec: Some(spec), eval });
@@ -128,7 +132,9 @@ async fn random_requests_get_client_errors_and_a_good_session_keeps_working() {
         }
         // The good session, between the noise: one whole step every few requests.
         if i % 5 == 0 {
-            let act = pb::ActRequest { items: vec![pb::ActItem { session_id: good, observation: Some(obs(i as f32 / 3000.0)) }] };
+            let act = pb::ActRequest {
+                items: vec![pb::ActItem { session_id: good, observation: Some(obs(i as f32 / 3000.0)) }],
+            };
             let reply = svc.act(Request::new(act)).await.expect("the good session acts").into_inner();
             assert!(reply.actions[0].action.iter().all(|a| a.is_finite()));
             let end = good_steps % 40 == 39;
@@ -139,7 +145,9 @@ async fn random_requests_get_client_errors_and_a_good_session_keeps_working() {
                 truncated: end,
                 final_observation: end.then(|| obs(0.0)),
             };
-            svc.observe(Request::new(pb::ObserveRequest { transitions: vec![t] })).await.expect("the good session observes");
+            svc.observe(Request::new(pb::ObserveRequest { transitions: vec![t] }))
+                .await
+                .expect("the good session observes");
             good_steps += 1;
         }
     }
@@ -152,5 +160,5 @@ async fn random_requests_get_client_errors_and_a_good_session_keeps_working() {
     assert!(status.episodes_stored >= good_steps / 40);
     assert_ne!(status.trainer_state, pb::TrainerState::Failed as i32, "{}", status.trainer_message);
     drop(svc);
-    running.join().expect("the acting thread never panicked");
+    server.stop().await.expect("the server stops cleanly: the acting thread never panicked");
 }

@@ -10,9 +10,16 @@ use crate::model::ResWm;
 /// The policy at every imagined step, stacked to [H, N, ...].
 #[derive(Debug)]
 pub enum Policy {
-    Gaussian { mean: Tensor, std: Tensor },
+    Gaussian {
+        mean: Tensor,
+        std: Tensor,
+    },
     /// `logits` composed, `residual` the network's δℓ; `index` [H, N] the drawn actions.
-    Categorical { logits: Tensor, residual: Tensor, index: Tensor },
+    Categorical {
+        logits: Tensor,
+        residual: Tensor,
+        index: Tensor,
+    },
 }
 
 #[derive(Debug)]

@@ -1,11 +1,8 @@
-//! The learner: the training copy of the model, its three optimisers and the
-//! counters that make a run resumable. One `train_step` trains world model,
-//! actor and critic together on one replayed batch.
-use std::collections::{BTreeMap, HashMap};
-use std::path::{Path, PathBuf};
+//! The ResWM-Dreamer learner: the training copy of the model and its three optimisers.
+//! One `train_step` trains world model, actor and critic together on one replayed batch.
+use std::collections::BTreeMap;
 
-use anyhow::{bail, Context, Result};
-use serde::{Deserialize, Serialize};
+use anyhow::{bail, Result};
 use tch::{nn, Tensor};
 
 use super::imagine::imagine;
@@ -13,29 +10,18 @@ use super::losses::{self, ReturnNorm};
 use super::optim::AdamW;
 use super::replay::Batch;
 use crate::config::Config;
-use crate::model::{self, Group, ResWm, Snapshot};
+use crate::model::{self, Group, ResWm};
+use crate::publish::Snapshot;
 use crate::spec::EnvSpec;
 
-/// Everything besides tensors that a resumed run needs.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
-pub struct Counters {
-    pub gradient_steps: u64,
-    pub model_version: u64,
-    pub steps_ingested: u64,
-    pub replayed_steps: u64,
-    pub sampler_rng: u64,
-    pub return_range: f64,
-    pub return_norm_initialised: bool,
-}
-
-pub struct Learner {
+pub struct DreamerLearner {
     pub cfg: Config,
     pub spec: EnvSpec,
     pub vs: nn::VarStore,
     pub model: ResWm,
-    opt_model: AdamW,
-    opt_actor: AdamW,
-    opt_critic: AdamW,
+    pub(crate) opt_model: AdamW,
+    pub(crate) opt_actor: AdamW,
+    pub(crate) opt_critic: AdamW,
     pub norm: ReturnNorm,
 }
 
@@ -43,7 +29,7 @@ fn tensors(vs: &nn::VarStore, group: Group) -> Vec<Tensor> {
     model::params(vs, group).into_iter().map(|(_, t)| t).collect()
 }
 
-impl Learner {
+impl DreamerLearner {
     /// A fresh learner; with `weights`, it starts from them (the acting path's initial weights).
     pub fn new(cfg: &Config, spec: &EnvSpec, weights: Option<&Snapshot>) -> Self {
         let (vs, model) = model::build(&cfg.model, spec, cfg.device());
@@ -52,7 +38,7 @@ impl Learner {
         }
         let t = &cfg.train;
         let opt = |g, lr| AdamW::new(tensors(&vs, g), lr, t.adam_eps, t.weight_decay, t.grad_clip);
-        Learner {
+        DreamerLearner {
             opt_model: opt(Group::WorldModel, t.lr_model),
             opt_actor: opt(Group::Actor, t.lr_actor),
             opt_critic: opt(Group::Critic, t.lr_critic),
@@ -91,85 +77,6 @@ impl Learner {
         clock.lap(&mut terms, "time/critic_backward");
         Ok(terms)
     }
-
-    pub fn snapshot(&self, version: u64) -> Snapshot {
-        Snapshot::of(&self.vs, version)
-    }
-
-    /// Writes a checkpoint into `dir/ckpt-<gradient steps>` atomically (a temporary
-    /// folder, renamed when complete), then points `dir/latest` at it.
-    pub fn save(&self, dir: &Path, counters: &Counters) -> Result<PathBuf> {
-        // A blown-up model must never replace the last good checkpoint.
-        for (name, t) in self.vs.variables() {
-            if !bool::try_from(t.isfinite().all())? {
-                bail!("refusing to checkpoint: weight {name} has non-finite values");
-            }
-        }
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-        let name = format!("ckpt-{:09}", counters.gradient_steps);
-        let tmp = dir.join(format!(".tmp-{name}-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&tmp);
-        std::fs::create_dir_all(&tmp)?;
-        self.vs.save(tmp.join("weights.ot")).context("saving weights")?;
-        let mut optim = self.opt_model.named_state("model");
-        optim.extend(self.opt_actor.named_state("actor"));
-        optim.extend(self.opt_critic.named_state("critic"));
-        Tensor::save_multi(&optim, tmp.join("optim.ot")).context("saving optimiser state")?;
-        let meta = Meta {
-            counters: Counters {
-                return_range: self.norm.range,
-                return_norm_initialised: self.norm.initialised,
-                ..counters.clone()
-            },
-            optimiser_steps: [self.opt_model.step, self.opt_actor.step, self.opt_critic.step],
-            spec: self.spec.clone(),
-        };
-        std::fs::write(tmp.join("meta.toml"), toml::to_string(&meta)?)?;
-        std::fs::write(tmp.join("config.toml"), self.cfg.to_toml())?;
-        sync_dir(&tmp)?;
-        let final_dir = dir.join(&name);
-        let _ = std::fs::remove_dir_all(&final_dir);
-        std::fs::rename(&tmp, &final_dir).context("renaming the checkpoint into place")?;
-        let latest_tmp = dir.join(".latest.tmp");
-        std::fs::write(&latest_tmp, format!("{name}\n"))?;
-        std::fs::File::open(&latest_tmp)?.sync_all()?;
-        std::fs::rename(&latest_tmp, dir.join("latest"))?;
-        sync_dir(dir)?;
-        prune(dir, &name, 3);
-        Ok(final_dir)
-    }
-
-    /// The checkpoint `dir/latest` names, or `None` where there is none.
-    pub fn latest(dir: &Path) -> Result<Option<PathBuf>> {
-        match std::fs::read_to_string(dir.join("latest")) {
-            Ok(name) => Ok(Some(dir.join(name.trim()))),
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
-            Err(e) => Err(e).with_context(|| format!("reading {}/latest", dir.display())),
-        }
-    }
-
-    /// Loads a checkpoint folder. Its saved config must describe the same model as `cfg`.
-    pub fn load(path: &Path, cfg: &Config) -> Result<(Learner, Counters)> {
-        let saved_cfg: Config = toml::from_str(
-            &std::fs::read_to_string(path.join("config.toml"))
-                .with_context(|| format!("reading {}/config.toml", path.display()))?,
-        )
-        .context("parsing the checkpoint's config")?;
-        check_compatible(&saved_cfg, cfg)?;
-        let meta: Meta = toml::from_str(&std::fs::read_to_string(path.join("meta.toml"))?)
-            .context("parsing the checkpoint's meta.toml")?;
-        let mut learner = Learner::new(cfg, &meta.spec, None);
-        learner.vs.load(path.join("weights.ot")).context("loading weights")?;
-        let saved: HashMap<String, Tensor> =
-            Tensor::load_multi_with_device(path.join("optim.ot"), cfg.device())?.into_iter().collect();
-        let [sm, sa, sc] = meta.optimiser_steps;
-        learner.opt_model.load_state(&saved, "model", sm)?;
-        learner.opt_actor.load_state(&saved, "actor", sa)?;
-        learner.opt_critic.load_state(&saved, "critic", sc)?;
-        learner.norm.range = meta.counters.return_range;
-        learner.norm.initialised = meta.counters.return_norm_initialised;
-        Ok((learner, meta.counters))
-    }
 }
 
 /// Seconds between laps, recorded under a name. (libtorch on CPU runs each op to
@@ -188,40 +95,6 @@ impl Clock {
     }
 }
 
-#[derive(Debug, Serialize, Deserialize)]
-struct Meta {
-    counters: Counters,
-    optimiser_steps: [i64; 3],
-    spec: EnvSpec,
-}
-
-/// A checkpoint loads only into a server whose model is configured the same way.
-pub fn check_compatible(saved: &Config, running: &Config) -> Result<()> {
-    if saved.model.variant != running.model.variant {
-        bail!(
-            "the checkpoint is of variant {:?} and this server runs variant {:?}: \
-             start the server with --set model.variant=\"{}\" to load it",
-            saved.model.variant.name(),
-            running.model.variant.name(),
-            saved.model.variant.name()
-        );
-    }
-    // The weights are float32 whatever the layers compute in, so that may differ.
-    let same = crate::config::ModelConfig {
-        conv_dtype: running.model.conv_dtype,
-        dense_dtype: running.model.dense_dtype,
-        ..saved.model.clone()
-    };
-    if same != running.model {
-        bail!(
-            "the checkpoint's model config differs from this server's:\n  checkpoint: {:?}\n  server:     {:?}",
-            saved.model,
-            running.model
-        );
-    }
-    Ok(())
-}
-
 fn ensure_finite(terms: &BTreeMap<String, f64>, what: &str) -> Result<()> {
     if let Some((k, v)) = terms.iter().find(|(_, v)| !v.is_finite()) {
         bail!("{what} loss term {k} is {v}: not finite (all terms: {terms:?})");
@@ -229,40 +102,19 @@ fn ensure_finite(terms: &BTreeMap<String, f64>, what: &str) -> Result<()> {
     Ok(())
 }
 
-fn sync_dir(dir: &Path) -> Result<()> {
-    for entry in std::fs::read_dir(dir)? {
-        let path = entry?.path();
-        if path.is_file() {
-            std::fs::File::open(&path)?.sync_all()?;
-        }
-    }
-    std::fs::File::open(dir)?.sync_all()?;
-    Ok(())
-}
-
-/// Keeps the newest `keep` checkpoints (and always `current`).
-fn prune(dir: &Path, current: &str, keep: usize) {
-    let Ok(entries) = std::fs::read_dir(dir) else { return };
-    let mut names: Vec<String> = entries
-        .filter_map(|e| e.ok()?.file_name().into_string().ok())
-        .filter(|n| n.starts_with("ckpt-"))
-        .collect();
-    names.sort();
-    let excess = names.len().saturating_sub(keep);
-    for name in names.into_iter().take(excess) {
-        if name != current {
-            let _ = std::fs::remove_dir_all(dir.join(name));
-        }
-    }
-}
-
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
+    use crate::agent::dreamer::Dreamer;
+    use crate::agent::Agent;
+    use crate::checkpoint;
     use crate::config::Dtype;
     use crate::learn::replay::{assemble, Episode, Frames};
+    use crate::learn::trainer::Run;
     use crate::model::ActInput;
+    use crate::rng::Rng;
     use crate::spec::{ActionSpace, ObsSpec};
+    use crate::stats::Counters;
     use tch::{Device, Kind};
 
     pub fn vector_spec() -> EnvSpec {
@@ -272,7 +124,7 @@ pub(crate) mod tests {
     /// A fixed dataset with learnable structure: x_{t+1} = 0.9·x_t + [a, 0] (a = first action
     /// dimension, repeated), reward = x_0. Deterministic in `seed`.
     pub fn synthetic_batch(spec: &EnvSpec, seed: u64, batch: usize, len: usize) -> Batch {
-        let mut rng = super::super::replay::Rng::new(seed);
+        let mut rng = Rng::new(seed);
         let mut uniform = || (rng.next_u64() >> 11) as f32 / (1u64 << 53) as f32 * 2.0 - 1.0;
         let episodes: Vec<_> = (0..batch)
             .map(|_| {
@@ -309,9 +161,9 @@ pub(crate) mod tests {
         tch::set_num_threads(1);
         tch::manual_seed(0);
         let spec = vector_spec();
-        let mut learner = Learner::new(&tiny(), &spec, None);
+        let mut learner = DreamerLearner::new(&tiny(), &spec, None);
         let batch = synthetic_batch(&spec, 1, 8, 8);
-        let wm = |l: &Learner| {
+        let wm = |l: &DreamerLearner| {
             let (loss, _, _) = losses::world_model_loss(&l.model, &batch, &l.cfg.train);
             loss.double_value(&[])
         };
@@ -338,7 +190,7 @@ pub(crate) mod tests {
         };
         let mut cfg = tiny();
         (cfg.model.conv_dtype, cfg.model.dense_dtype) = (Dtype::Bfloat16, Dtype::Bfloat16);
-        let mut rng = super::super::replay::Rng::new(3);
+        let mut rng = Rng::new(3);
         let pattern: Vec<f32> = (0..16 * 16 * 3).map(|_| rng.below(256) as f32).collect();
         let episodes: Vec<_> = (0..4)
             .map(|_| {
@@ -363,7 +215,7 @@ pub(crate) mod tests {
             })
             .collect();
         let batch = assemble(&episodes, 8, &spec, Device::Cpu);
-        let mut learner = Learner::new(&cfg, &spec, None);
+        let mut learner = DreamerLearner::new(&cfg, &spec, None);
         let recon = |terms: BTreeMap<String, f64>| terms["wm/recon"];
         let before = recon(learner.train_step(&batch).unwrap());
         let mut after = before;
@@ -378,7 +230,7 @@ pub(crate) mod tests {
         let _rng = crate::torch_rng_lock();
         tch::manual_seed(0);
         let spec = vector_spec();
-        let mut learner = Learner::new(&tiny(), &spec, None);
+        let mut learner = DreamerLearner::new(&tiny(), &spec, None);
         let batch = synthetic_batch(&spec, 2, 4, 8);
         let (_, roll, _) = losses::world_model_loss(&learner.model, &batch, &learner.cfg.train);
         let start = roll.post.detach().flatten_batch();
@@ -386,12 +238,23 @@ pub(crate) mod tests {
         let actor_params = tensors(&learner.vs, Group::Actor);
         // s_1 depends on the actor only through δa_0 and the transition.
         let through_dynamics = Tensor::run_backward(&[imag.feat.get(1).sum(Kind::Float)], &actor_params, true, false);
-        let norm: f64 = through_dynamics.iter().filter(|g| g.defined()).map(|g| g.square().sum(Kind::Float).double_value(&[])).sum();
+        let norm: f64 = through_dynamics
+            .iter()
+            .filter(|g| g.defined())
+            .map(|g| g.square().sum(Kind::Float).double_value(&[]))
+            .sum();
         assert!(norm > 0.0, "no gradient from s_1 into the actor");
 
-        let wm_before: Vec<Tensor> = tensors(&learner.vs, Group::WorldModel).iter().map(|t| t.detach().copy()).collect();
+        let wm_before: Vec<Tensor> =
+            tensors(&learner.vs, Group::WorldModel).iter().map(|t| t.detach().copy()).collect();
         let actor_before: Vec<Tensor> = actor_params.iter().map(|t| t.detach().copy()).collect();
-        let b = losses::behavior_losses(&learner.model, &imag, learner.cfg.model.variant, &learner.cfg.train, &mut learner.norm);
+        let b = losses::behavior_losses(
+            &learner.model,
+            &imag,
+            learner.cfg.model.variant,
+            &learner.cfg.train,
+            &mut learner.norm,
+        );
         learner.opt_actor.minimize(&b.actor);
         for (now, before) in tensors(&learner.vs, Group::WorldModel).iter().zip(&wm_before) {
             assert!(now.equal(before), "the actor loss moved a world-model weight");
@@ -408,7 +271,7 @@ pub(crate) mod tests {
         let spec = vector_spec();
         let mut cfg = tiny();
         cfg.model.transition_prev_action = true;
-        let mut learner = Learner::new(&cfg, &spec, None);
+        let mut learner = DreamerLearner::new(&cfg, &spec, None);
         assert_eq!(learner.model.input_dim, 4);
         // The synthetic episodes store u_t = δa_t (width 2); widen them to [δa_t, a_{t-1}].
         let narrow = synthetic_batch(&spec, 4, 4, 8);
@@ -430,10 +293,16 @@ pub(crate) mod tests {
             obs: ObsSpec::Pixels { height: 32, width: 32, channels: 1 },
             action: ActionSpace::Discrete { n: 4 },
         };
-        let mut learner = Learner::new(&tiny(), &spec, None);
+        let mut learner = DreamerLearner::new(&tiny(), &spec, None);
         let ep = Episode {
             obs: Frames::U8((0..(9 * 32 * 32)).map(|i| (i % 251) as u8).collect()),
-            actions: (0..8).flat_map(|t| { let mut v = vec![0.0; 4]; v[t % 4] = 1.0; v }).collect(),
+            actions: (0..8)
+                .flat_map(|t| {
+                    let mut v = vec![0.0; 4];
+                    v[t % 4] = 1.0;
+                    v
+                })
+                .collect(),
             inputs: (0..32).map(|i| (i as f32 * 0.1).sin()).collect(),
             rewards: (0..8).map(|t| t as f32).collect(),
             terminated: true,
@@ -453,21 +322,27 @@ pub(crate) mod tests {
         tch::manual_seed(0);
         let spec = vector_spec();
         let cfg = tiny();
-        let mut learner = Learner::new(&cfg, &spec, None);
+        let mut learner = DreamerLearner::new(&cfg, &spec, None);
         let batch = synthetic_batch(&spec, 3, 4, 8);
         for _ in 0..3 {
             learner.train_step(&batch).unwrap();
         }
         let dir = std::env::temp_dir().join(format!("reswm-ckpt-test-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
-        let counters = Counters { gradient_steps: 3, model_version: 1, ..Counters::default() };
-        let path = learner.save(&dir, &counters).unwrap();
-        assert_eq!(Learner::latest(&dir).unwrap(), Some(path.clone()));
-        let (mut loaded, back) = Learner::load(&path, &cfg).unwrap();
-        assert_eq!(back.gradient_steps, 3);
-        assert_eq!(loaded.norm, learner.norm);
+        let counters = Counters { gradient_steps: 3, model_version: 1, steps_ingested: 40, replayed_steps: 96 };
+        // A sampler state above i64::MAX, which a TOML integer could not hold.
+        let run = Run { learner, sampler: Rng::new(9), counters };
+        assert!(run.sampler.state() > i64::MAX as u64);
+        let path = run.save(Dreamer::NAME, &dir, &cfg).unwrap();
+        assert_eq!(checkpoint::latest(&dir).unwrap(), Some(path.clone()));
+        let back = Run::restore::<Dreamer>(&path, &cfg).unwrap();
+        assert_eq!(back.counters, run.counters);
+        assert_eq!(back.sampler.state(), run.sampler.state());
+        assert_eq!(back.learner.norm, run.learner.norm);
+        assert!(back.learner.norm.initialised);
+        let (mut learner, mut loaded) = (run.learner, back.learner);
 
-        let act = |l: &Learner| {
+        let act = |l: &DreamerLearner| {
             tch::manual_seed(42);
             let obs = Tensor::from_slice(&[0.1f32, -0.2, 0.3, 0.5, 0.5, 0.5]).view([2, 3]);
             let state = l.model.rssm.initial(2, Device::Cpu);
@@ -501,19 +376,20 @@ pub(crate) mod tests {
         // Another model's checkpoint is refused with the difference named.
         let mut other = cfg.clone();
         other.model.deter += 1;
-        let err = Learner::load(&path, &other).err().expect("refused");
+        let err = Run::restore::<Dreamer>(&path, &other).err().expect("refused");
         assert!(format!("{err:#}").contains("model config differs"), "{err:#}");
         // Non-finite weights are never written.
         let _ = tch::no_grad(|| learner.vs.variables().values().next().unwrap().get(0).fill_(f64::NAN));
-        let err = learner.save(&dir, &Counters::default()).err().expect("refused");
+        let run = Run { learner, sampler: Rng::new(9), counters: Counters::default() };
+        let err = run.save(Dreamer::NAME, &dir, &cfg).expect_err("refused");
         assert!(format!("{err:#}").contains("non-finite"), "{err:#}");
-        assert_eq!(Learner::latest(&dir).unwrap(), Some(path.clone()));
+        assert_eq!(checkpoint::latest(&dir).unwrap(), Some(path.clone()));
         // What the layers compute in is not part of the weights: that loads.
         let mut other = cfg.clone();
         let flip = |d| if d == Dtype::Float32 { Dtype::Bfloat16 } else { Dtype::Float32 };
         other.model.conv_dtype = flip(cfg.model.conv_dtype);
         other.model.dense_dtype = flip(cfg.model.dense_dtype);
-        assert!(Learner::load(&path, &other).is_ok());
+        assert!(Run::restore::<Dreamer>(&path, &other).is_ok());
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

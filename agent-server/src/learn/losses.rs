@@ -23,6 +23,7 @@ use tch::{Kind, Reduction, Tensor};
 
 use super::imagine::{Imagination, Policy};
 use super::replay::Batch;
+use crate::checkpoint::{self, Component};
 use crate::config::{TrainConfig, Variant};
 use crate::model::nets::preprocess;
 use crate::model::rssm::State;
@@ -158,6 +159,20 @@ impl ReturnNorm {
     }
 }
 
+/// The return scale's EMA; `decay` comes from the config.
+impl Component for ReturnNorm {
+    fn save(&self, state: &mut checkpoint::State) -> anyhow::Result<()> {
+        state.put("range", self.range)?;
+        state.put("initialised", self.initialised)
+    }
+
+    fn load(&mut self, state: &checkpoint::State) -> anyhow::Result<()> {
+        self.range = state.get("range")?;
+        self.initialised = state.get("initialised")?;
+        Ok(())
+    }
+}
+
 pub struct BehaviorLosses {
     pub actor: Tensor,
     pub critic: Tensor,
@@ -221,7 +236,10 @@ pub fn behavior_losses(
     terms.insert("actor/loss".into(), actor.double_value(&[]));
     terms.insert("actor/entropy".into(), entropy.mean(Kind::Float).double_value(&[]));
     terms.insert("actor/residual_kl".into(), reg_kl.mean(Kind::Float).double_value(&[]));
-    terms.insert("actor/residual_sq".into(), imag.residual.square().sum_dim_intlist(-1, false, Kind::Float).mean(Kind::Float).double_value(&[]));
+    terms.insert(
+        "actor/residual_sq".into(),
+        imag.residual.square().sum_dim_intlist(-1, false, Kind::Float).mean(Kind::Float).double_value(&[]),
+    );
     terms.insert("actor/return_scale".into(), scale);
     terms.insert("critic/loss".into(), critic.double_value(&[]));
     terms.insert("imag/return".into(), returns.mean(Kind::Float).double_value(&[]));
@@ -239,11 +257,8 @@ mod tests {
         let _rng = crate::torch_rng_lock();
         // KL(N(μ, s²) ‖ N(0, σ²)) = log(σ/s) + (s² + μ²)/(2σ²) − ½, per dimension.
         let (mu, s, sigma) = ([0.3f32, -1.2], [0.5f32, 2.0], 0.7f32);
-        let want: f32 = mu
-            .iter()
-            .zip(s)
-            .map(|(m, s)| (sigma / s).ln() + (s * s + m * m) / (2.0 * sigma * sigma) - 0.5)
-            .sum();
+        let want: f32 =
+            mu.iter().zip(s).map(|(m, s)| (sigma / s).ln() + (s * s + m * m) / (2.0 * sigma * sigma) - 0.5).sum();
         let m1 = Tensor::from_slice(&mu);
         let s1 = Tensor::from_slice(&s);
         let m2 = Tensor::zeros([2], (Kind::Float, Device::Cpu));

@@ -1,6 +1,8 @@
-//! Learning: the replay store, the losses, the optimiser and the trainer thread.
+//! Learning: the replay store, the losses, the optimiser, the train-ratio limiter and
+//! the trainer thread.
 pub mod imagine;
 pub mod learner;
+pub mod limiter;
 pub mod losses;
 pub mod optim;
 pub mod replay;

@@ -3,6 +3,8 @@
 //! in a checkpoint (tch's optimisers expose no way to read them).
 use tch::Tensor;
 
+use crate::checkpoint::{Component, State};
+
 #[derive(Debug)]
 pub struct AdamW {
     params: Vec<Tensor>,
@@ -34,18 +36,6 @@ impl AdamW {
         }
     }
 
-    pub fn zero_grad(&mut self) {
-        for p in &mut self.params {
-            p.zero_grad();
-        }
-    }
-
-    /// Steps on the gradients in the parameters' `.grad`.
-    pub fn step(&mut self) -> f64 {
-        let grads: Vec<Tensor> = self.params.iter().map(|p| p.grad()).collect();
-        self.apply(&grads)
-    }
-
     /// Steps on `loss`'s gradient with respect to this optimiser's parameters alone:
     /// nothing accumulates in any `.grad`, so no other network receives this loss's gradient.
     pub fn minimize(&mut self, loss: &Tensor) -> f64 {
@@ -61,13 +51,10 @@ impl AdamW {
             if defined.is_empty() {
                 return 0.0;
             }
-            let norm = Tensor::stack(
-                &defined.iter().map(|g| g.square().sum(tch::Kind::Float)).collect::<Vec<_>>(),
-                0,
-            )
-            .sum(tch::Kind::Float)
-            .sqrt()
-            .double_value(&[]);
+            let norm = Tensor::stack(&defined.iter().map(|g| g.square().sum(tch::Kind::Float)).collect::<Vec<_>>(), 0)
+                .sum(tch::Kind::Float)
+                .sqrt()
+                .double_value(&[]);
             let scale = if norm > self.clip && norm.is_finite() { self.clip / (norm + 1e-6) } else { 1.0 };
             self.step += 1;
             let bc1 = 1.0 - self.beta1.powi(self.step as i32);
@@ -90,25 +77,30 @@ impl AdamW {
             norm
         })
     }
+}
 
-    /// Moments as named tensors, for checkpoints.
-    pub fn named_state(&self, prefix: &str) -> Vec<(String, Tensor)> {
-        let m = self.m.iter().enumerate().map(|(i, t)| (format!("{prefix}.m.{i}"), t.shallow_clone()));
-        let v = self.v.iter().enumerate().map(|(i, t)| (format!("{prefix}.v.{i}"), t.shallow_clone()));
-        m.chain(v).collect()
+/// Its moments and step count.
+impl Component for AdamW {
+    fn save(&self, state: &mut State) -> anyhow::Result<()> {
+        for (kind, moments) in [("m", &self.m), ("v", &self.v)] {
+            for (i, t) in moments.iter().enumerate() {
+                state.tensors.insert(format!("{kind}.{i}"), t.shallow_clone());
+            }
+        }
+        state.put("step", self.step)
     }
 
-    /// Restores what `named_state` saved (shapes must match this optimiser's parameters).
-    pub fn load_state(&mut self, saved: &std::collections::HashMap<String, Tensor>, prefix: &str, step: i64) -> anyhow::Result<()> {
+    /// The shapes must match this optimiser's parameters.
+    fn load(&mut self, state: &State) -> anyhow::Result<()> {
         for (kind, moments) in [("m", &mut self.m), ("v", &mut self.v)] {
             for (i, t) in moments.iter_mut().enumerate() {
-                let name = format!("{prefix}.{kind}.{i}");
-                let src = saved.get(&name).ok_or_else(|| anyhow::anyhow!("checkpoint lacks {name}"))?;
+                let name = format!("{kind}.{i}");
+                let src = state.tensor(&name)?;
                 anyhow::ensure!(src.size() == t.size(), "{name}: shape {:?}, expected {:?}", src.size(), t.size());
                 tch::no_grad(|| t.copy_(src));
             }
         }
-        self.step = step;
+        self.step = state.get("step")?;
         Ok(())
     }
 }
@@ -124,9 +116,7 @@ mod tests {
         let p = Tensor::from_slice(&[1.0f32, -2.0, 3.0]).set_requires_grad(true);
         let mut opt = AdamW::new(vec![p.shallow_clone()], 0.1, 1e-8, 0.0, 1e9);
         let loss = (&p * Tensor::from_slice(&[2.0f32, -3.0, 0.5])).sum(Kind::Float);
-        opt.zero_grad();
-        loss.backward();
-        opt.step();
+        opt.minimize(&loss);
         let got: Vec<f32> = p.detach().try_into().unwrap();
         let want = [0.9f32, -1.9, 2.9];
         for (g, w) in got.iter().zip(want) {
@@ -140,9 +130,7 @@ mod tests {
         let mut opt = AdamW::new(vec![p.shallow_clone()], 0.1, 1e-8, 0.5, 1e9);
         // Zero gradient: the only change is p ← p·(1 − lr·wd).
         let loss = (&p * 0.0).sum(Kind::Float);
-        opt.zero_grad();
-        loss.backward();
-        opt.step();
+        opt.minimize(&loss);
         let got: Vec<f32> = p.detach().try_into().unwrap();
         assert!(got.iter().all(|&x| (x - 0.95).abs() < 1e-6), "{got:?}");
     }
@@ -152,8 +140,6 @@ mod tests {
         let p = Tensor::zeros([2], (Kind::Float, Device::Cpu)).set_requires_grad(true);
         let mut opt = AdamW::new(vec![p.shallow_clone()], 0.1, 1e-8, 0.0, 1.0);
         let loss = (&p * Tensor::from_slice(&[3.0f32, 4.0])).sum(Kind::Float);
-        opt.zero_grad();
-        loss.backward();
-        assert!((opt.step() - 5.0).abs() < 1e-5);
+        assert!((opt.minimize(&loss) - 5.0).abs() < 1e-5);
     }
 }

@@ -1,26 +1,27 @@
-//! The background trainer thread: owns the learner, samples replay at the train
-//! ratio, publishes versioned weight snapshots for acting, writes checkpoints.
+//! The background trainer thread: owns the learner, samples replay while the limiter says
+//! gradient steps are due, publishes versioned weights for acting, writes checkpoints.
 use std::panic::{self, AssertUnwindSafe};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{self, Receiver, RecvTimeoutError, TryRecvError};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::Duration;
 
+use anyhow::Context;
 use tokio::sync::oneshot;
 
-use super::learner::{Counters, Learner};
-use super::replay::{assemble, Replay, Rng};
+use super::limiter::Limiter;
+use super::replay::{assemble, Replay};
+use crate::agent::{Agent, Learner};
+use crate::checkpoint::{self, Meta, Saved};
 use crate::config::Config;
 use crate::error::Error;
-use crate::model::Snapshot;
 use crate::pb::TrainerState;
+use crate::publish::{Publication, Snapshot};
+use crate::rng::Rng;
 use crate::spec::EnvSpec;
-use crate::stats::Stats;
-
-/// Where the trainer leaves its newest weights; the acting path takes them between batches.
-pub type Mailbox = Arc<Mutex<Option<Snapshot>>>;
+use crate::stats::{Counters, Stats};
 
 pub enum Request {
     /// The first session fixed the spec; these are the acting path's initial weights.
@@ -56,6 +57,47 @@ impl TrainerHandle {
     }
 }
 
+/// A learner with the trainer's own state: what a checkpoint holds.
+pub struct Run<L> {
+    pub learner: L,
+    /// Picks replay windows; saved, so a resumed run samples as the run would have.
+    pub sampler: Rng,
+    pub counters: Counters,
+}
+
+impl<L: Learner> Run<L> {
+    /// Writes a checkpoint of this run into `dir`.
+    pub fn save(&self, agent: &str, dir: &Path, cfg: &Config) -> anyhow::Result<PathBuf> {
+        let meta = Meta {
+            agent: agent.into(),
+            spec: self.learner.spec().clone(),
+            gradient_steps: self.counters.gradient_steps,
+        };
+        let mut parts = self.learner.components();
+        parts.push(("sampler", &self.sampler));
+        parts.push(("counters", &self.counters));
+        checkpoint::save(dir, &meta, cfg, &parts)
+    }
+
+    /// Loads the checkpoint folder `path` for a server running agent `A` with `cfg`.
+    pub fn restore<A: Agent<Learner = L>>(path: &Path, cfg: &Config) -> anyhow::Result<Self> {
+        let saved = Saved::open(path)?;
+        saved.check(A::NAME, cfg)?;
+        let mut run =
+            Run { learner: L::build(cfg, &saved.meta.spec, None), sampler: Rng::new(0), counters: Counters::default() };
+        let mut parts = run.learner.components_mut();
+        parts.push(("sampler", &mut run.sampler));
+        parts.push(("counters", &mut run.counters));
+        saved.load(&mut parts, cfg.device())?;
+        Ok(run)
+    }
+}
+
+/// A run resumed from a checkpoint: the acting path starts from its weights.
+pub fn resume<A: Agent>(path: &Path, cfg: &Config) -> anyhow::Result<Run<A::Learner>> {
+    Run::restore::<A>(path, cfg).with_context(|| format!("resuming from {}", path.display()))
+}
+
 pub struct Trainer {
     stop: Arc<AtomicBool>,
     thread: Option<JoinHandle<()>>,
@@ -66,28 +108,28 @@ struct Shared {
     checkpoint_dir: Option<PathBuf>,
     replay: Arc<Mutex<Replay>>,
     stats: Arc<Stats>,
-    mailbox: Mailbox,
+    publication: Arc<Publication>,
     stop: Arc<AtomicBool>,
 }
 
 impl Trainer {
-    /// Starts the thread; `resumed` is a learner loaded from a checkpoint, if any.
-    pub fn spawn(
+    /// Starts the thread; `resumed` is a run loaded from a checkpoint, if any.
+    pub fn spawn<A: Agent>(
         cfg: Config,
         checkpoint_dir: Option<PathBuf>,
-        resumed: Option<(Learner, Counters)>,
+        resumed: Option<Run<A::Learner>>,
         replay: Arc<Mutex<Replay>>,
         stats: Arc<Stats>,
-        mailbox: Mailbox,
+        publication: Arc<Publication>,
     ) -> (Self, TrainerHandle) {
         let (tx, rx) = mpsc::channel();
         let stop = Arc::new(AtomicBool::new(false));
-        let shared = Shared { cfg, checkpoint_dir, replay, stats, mailbox, stop: stop.clone() };
+        let shared = Shared { cfg, checkpoint_dir, replay, stats, publication, stop: stop.clone() };
         let thread = std::thread::Builder::new()
             .name("trainer".into())
             .spawn(move || {
                 let stats = shared.stats.clone();
-                match panic::catch_unwind(AssertUnwindSafe(|| run(&shared, resumed, rx))) {
+                match panic::catch_unwind(AssertUnwindSafe(|| run::<A>(&shared, resumed, rx))) {
                     Ok(Ok(())) => stats.set_trainer(TrainerState::Stopped, "stopped"),
                     Ok(Err(err)) => {
                         tracing::error!("trainer failed: {err:#}");
@@ -108,8 +150,8 @@ impl Trainer {
         (Trainer { stop, thread: Some(thread) }, TrainerHandle { tx })
     }
 
-    /// Asks the thread to stop after its current step (writing a final checkpoint
-    /// where a folder is configured) and waits for it.
+    /// Asks the thread to stop after its current step (writing a final checkpoint where
+    /// a folder is configured) and waits for it.
     pub fn join(mut self) {
         self.stop.store(true, Ordering::SeqCst);
         if let Some(t) = self.thread.take() {
@@ -118,54 +160,36 @@ impl Trainer {
     }
 }
 
-struct Run {
-    learner: Learner,
-    rng: Rng,
-}
-
 impl Shared {
-    fn counters(&self, run: &Run) -> Counters {
-        Counters {
-            gradient_steps: Stats::get(&self.stats.gradient_steps),
-            model_version: Stats::get(&self.stats.model_version).max(Stats::get(&self.stats.published_version)),
-            steps_ingested: Stats::get(&self.stats.steps_ingested),
-            replayed_steps: Stats::get(&self.stats.replayed_steps),
-            sampler_rng: run.rng.state(),
-            ..Counters::default()
-        }
+    fn save<A: Agent>(&self, run: &mut Run<A::Learner>) -> Result<(PathBuf, u64), Error> {
+        let dir = self
+            .checkpoint_dir
+            .as_ref()
+            .ok_or_else(|| Error::precondition("this server was started without --checkpoint-dir: nowhere to save"))?;
+        run.counters = self.stats.counters(self.publication.version());
+        let path = run.save(A::NAME, dir, &self.cfg).map_err(|e| Error::Internal(format!("{e:#}")))?;
+        let steps = run.counters.gradient_steps;
+        tracing::info!("checkpoint {} at gradient step {steps}", path.display());
+        Ok((path, steps))
     }
 
-    fn save(&self, run: &Run) -> Result<(PathBuf, u64), Error> {
-        let dir = self.checkpoint_dir.as_ref().ok_or_else(|| {
-            Error::precondition("this server was started without --checkpoint-dir: nowhere to save")
-        })?;
-        let counters = self.counters(run);
-        let path = run.learner.save(dir, &counters).map_err(|e| Error::Internal(format!("{e:#}")))?;
-        tracing::info!("checkpoint {} at gradient step {}", path.display(), counters.gradient_steps);
-        Ok((path, counters.gradient_steps))
+    fn publish<L: Learner>(&self, run: &Run<L>) -> u64 {
+        self.publication.publish(|version| run.learner.snapshot(version))
     }
 
-    fn publish(&self, run: &Run) -> u64 {
-        let version = self.stats.published_version.fetch_add(1, Ordering::SeqCst) + 1;
-        *self.mailbox.lock().expect("mailbox lock") = Some(run.learner.snapshot(version));
-        version
-    }
-
-    fn load(&self, run: &mut Option<Run>, path: PathBuf) -> Result<u64, Error> {
-        let (learner, counters) =
-            Learner::load(&path, &self.cfg).map_err(|e| Error::precondition(format!("{e:#}")))?;
-        if let Some(r) = run.as_ref() {
-            if r.learner.spec != learner.spec {
-                return Err(Error::precondition(format!(
-                    "checkpoint is for [{}]; this server holds [{}]",
-                    learner.spec, r.learner.spec
-                )));
-            }
-        } else {
+    fn load<A: Agent>(&self, run: &mut Option<Run<A::Learner>>, path: PathBuf) -> Result<u64, Error> {
+        let loaded = Run::restore::<A>(&path, &self.cfg).map_err(|e| Error::precondition(format!("{e:#}")))?;
+        let Some(current) = run.as_ref() else {
             return Err(Error::precondition("open a session first: the server has no model yet"));
+        };
+        if current.learner.spec() != loaded.learner.spec() {
+            return Err(Error::precondition(format!(
+                "checkpoint is for [{}]; this server holds [{}]",
+                loaded.learner.spec(),
+                current.learner.spec()
+            )));
         }
-        self.stats.gradient_steps.store(counters.gradient_steps, Ordering::SeqCst);
-        let loaded = Run { learner, rng: Rng::from_state(counters.sampler_rng) };
+        self.stats.gradient_steps.store(loaded.counters.gradient_steps, Ordering::SeqCst);
         let version = self.publish(&loaded);
         *run = Some(loaded);
         tracing::info!("loaded {} as model version {version}", path.display());
@@ -173,47 +197,48 @@ impl Shared {
     }
 
     /// Answers a request from the service or the acting engine.
-    fn handle(&self, run: &mut Option<Run>, request: Request) {
+    fn handle<A: Agent>(&self, run: &mut Option<Run<A::Learner>>, request: Request) {
         match request {
             Request::Start { spec, weights } => {
                 if run.is_none() {
-                    let learner = Learner::new(&self.cfg, &spec, Some(&weights));
-                    *run = Some(Run { learner, rng: Rng::new(self.cfg.seed.wrapping_add(1)) });
+                    let learner = A::Learner::build(&self.cfg, &spec, Some(&weights));
+                    let sampler = Rng::new(self.cfg.seed.wrapping_add(1));
+                    *run = Some(Run { learner, sampler, counters: Counters::default() });
                 }
             }
             Request::Save { reply } => {
-                let result = match run.as_ref() {
-                    Some(r) => self.save(r),
+                let result = match run.as_mut() {
+                    Some(r) => self.save::<A>(r),
                     None => Err(Error::precondition("no model yet: open a session first")),
                 };
                 let _ = reply.send(result);
             }
             Request::Load { path, reply } => {
-                let _ = reply.send(self.load(run, path));
+                let _ = reply.send(self.load::<A>(run, path));
             }
         }
     }
 }
 
-fn run(sh: &Shared, resumed: Option<(Learner, Counters)>, rx: Receiver<Request>) -> anyhow::Result<()> {
+fn run<A: Agent>(sh: &Shared, resumed: Option<Run<A::Learner>>, rx: Receiver<Request>) -> anyhow::Result<()> {
     tch::set_num_threads(sh.cfg.train.threads);
-    let mut run = resumed.map(|(learner, c)| Run { learner, rng: Rng::from_state(c.sampler_rng) });
+    let mut run = resumed;
     let t = &sh.cfg.train;
     let (b, l) = (t.batch_size as usize, t.seq_len as usize);
-    let per_step = (b * l) as u64;
+    let limiter = Limiter::new(t);
 
     while !sh.stop.load(Ordering::SeqCst) {
         // Requests first, so Save and Load never wait behind a long prefill.
         loop {
             match rx.try_recv() {
-                Ok(req) => sh.handle(&mut run, req),
+                Ok(req) => sh.handle::<A>(&mut run, req),
                 Err(TryRecvError::Empty) => break,
                 Err(TryRecvError::Disconnected) => break,
             }
         }
         let Some(r) = run.as_mut() else {
             match rx.recv_timeout(Duration::from_millis(50)) {
-                Ok(req) => sh.handle(&mut run, req),
+                Ok(req) => sh.handle::<A>(&mut run, req),
                 Err(RecvTimeoutError::Timeout) => {}
                 Err(RecvTimeoutError::Disconnected) => std::thread::sleep(Duration::from_millis(50)),
             }
@@ -229,42 +254,38 @@ fn run(sh: &Shared, resumed: Option<(Learner, Counters)>, rx: Receiver<Request>)
             std::thread::sleep(Duration::from_millis(20));
             continue;
         }
-        // Replayed steps per env step held at train_ratio, counted from the end of prefill.
-        let done = Stats::get(&sh.stats.gradient_steps);
-        let due = (ingested.saturating_sub(t.prefill_steps) as f64 * t.train_ratio / per_step as f64) as u64 + 1;
-        if done >= due {
+        if !limiter.may_train(ingested, Stats::get(&sh.stats.gradient_steps)) {
             std::thread::sleep(Duration::from_millis(2));
             continue;
         }
-        let picks = sh.replay.lock().expect("replay lock").pick(b, l, &mut r.rng);
+        let picks = sh.replay.lock().expect("replay lock").pick(b, l, &mut r.sampler);
         let Some(picks) = picks else {
             sh.stats.set_trainer(TrainerState::Prefilling, format!("no episode of {l} observations in replay yet"));
             std::thread::sleep(Duration::from_millis(20));
             continue;
         };
-        sh.stats.trainer_busy.store(true, Ordering::Relaxed);
-        let batch = assemble(&picks, l, &r.learner.spec, r.learner.cfg.device());
+        sh.publication.set_trainer_busy(true);
+        let batch = assemble(&picks, l, r.learner.spec(), sh.cfg.device());
         let terms = r.learner.train_step(&batch);
-        sh.stats.trainer_busy.store(false, Ordering::Relaxed);
+        sh.publication.set_trainer_busy(false);
         let terms = terms?;
         let steps = sh.stats.gradient_steps.fetch_add(1, Ordering::SeqCst) + 1;
-        sh.stats.replayed_steps.fetch_add(per_step, Ordering::SeqCst);
+        sh.stats.replayed_steps.fetch_add(limiter.per_step, Ordering::SeqCst);
         {
             let mut status = sh.stats.trainer.lock().expect("stats lock");
             status.state = TrainerState::Training;
             status.message = format!("gradient step {steps}");
             status.losses = terms;
         }
-        let r = run.as_ref().expect("present");
-        if steps % t.publish_every.max(1) == 0 {
+        if steps.is_multiple_of(t.publish_every.max(1)) {
             sh.publish(r);
         }
-        if t.checkpoint_every > 0 && steps % t.checkpoint_every == 0 && sh.checkpoint_dir.is_some() {
-            sh.save(r).map_err(|e| anyhow::anyhow!("periodic checkpoint: {e}"))?;
+        if t.checkpoint_every > 0 && steps.is_multiple_of(t.checkpoint_every) && sh.checkpoint_dir.is_some() {
+            sh.save::<A>(r).map_err(|e| anyhow::anyhow!("periodic checkpoint: {e}"))?;
         }
     }
-    if let (Some(r), Some(_)) = (run.as_ref(), sh.checkpoint_dir.as_ref()) {
-        sh.save(r).map_err(|e| anyhow::anyhow!("final checkpoint: {e}"))?;
+    if let (Some(r), Some(_)) = (run.as_mut(), sh.checkpoint_dir.as_ref()) {
+        sh.save::<A>(r).map_err(|e| anyhow::anyhow!("final checkpoint: {e}"))?;
     }
     Ok(())
 }

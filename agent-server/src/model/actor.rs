@@ -26,9 +26,15 @@ pub struct Actor {
 /// The policy's distribution at one step, for a batch.
 #[derive(Debug)]
 pub enum PolicyDist {
-    Gaussian { mean: Tensor, std: Tensor },
+    Gaussian {
+        mean: Tensor,
+        std: Tensor,
+    },
     /// `residual` is the network's output δℓ; `logits` the composed ones actions are drawn from.
-    Categorical { residual: Tensor, logits: Tensor },
+    Categorical {
+        residual: Tensor,
+        logits: Tensor,
+    },
 }
 
 /// What the policy chose at one step.

@@ -144,10 +144,6 @@ impl ResWm {
         }
     }
 
-    pub fn action_dim(&self) -> i64 {
-        self.spec.action.dim()
-    }
-
     /// ODL → RSSM posterior → residual actor → `a_t`: [`ResWm::prepare`] then
     /// [`ResWm::act_prepared`]. Call under `no_grad`.
     pub fn act(&self, input: &ActInput) -> ActOutput {
@@ -210,32 +206,6 @@ pub fn update_target(vs: &nn::VarStore, tau: f64) {
             t.copy_(&(&t * (1.0 - tau) + c * tau));
         }
     });
-}
-
-/// A versioned copy of every weight, handed from the trainer to the acting path.
-pub struct Snapshot {
-    pub version: u64,
-    vars: Vec<(String, Tensor)>,
-}
-
-impl Snapshot {
-    pub fn of(vs: &nn::VarStore, version: u64) -> Self {
-        let vars = tch::no_grad(|| {
-            vs.variables().into_iter().map(|(name, t)| (name, t.detach().copy())).collect()
-        });
-        Snapshot { version, vars }
-    }
-
-    /// Copies the weights into `vs`, which must hold the same variables.
-    pub fn load_into(&self, vs: &nn::VarStore) {
-        let mut dst = vs.variables();
-        tch::no_grad(|| {
-            for (name, src) in &self.vars {
-                let t = dst.get_mut(name).expect("snapshot of a model with other variables");
-                t.copy_(src);
-            }
-        });
-    }
 }
 
 #[cfg(test)]
@@ -311,10 +281,8 @@ mod tests {
     #[test]
     fn eval_rows_are_deterministic_and_train_rows_sample() {
         let _rng = crate::torch_rng_lock();
-        let spec = EnvSpec {
-            obs: ObsSpec::Vector { dim: 5 },
-            action: ActionSpace::Box { low: vec![-1.0], high: vec![1.0] },
-        };
+        let spec =
+            EnvSpec { obs: ObsSpec::Vector { dim: 5 }, action: ActionSpace::Box { low: vec![-1.0], high: vec![1.0] } };
         let cfg = Config::preset("tiny").unwrap().model;
         let (_vs, m) = build(&cfg, &spec, Device::Cpu);
         let x = inputs(&m, 4);
@@ -363,13 +331,10 @@ mod tests {
     fn snapshot_round_trips_weights() {
         let _rng = crate::torch_rng_lock();
         let cfg = Config::preset("tiny").unwrap().model;
-        let spec = EnvSpec {
-            obs: ObsSpec::Vector { dim: 3 },
-            action: ActionSpace::Discrete { n: 2 },
-        };
+        let spec = EnvSpec { obs: ObsSpec::Vector { dim: 3 }, action: ActionSpace::Discrete { n: 2 } };
         let (a, _) = build(&cfg, &spec, Device::Cpu);
         let (b, _) = build(&cfg, &spec, Device::Cpu);
-        Snapshot::of(&a, 1).load_into(&b);
+        crate::publish::Snapshot::of(&a, 1).load_into(&b);
         let va = a.variables();
         for (name, t) in b.variables() {
             assert!(t.equal(&va[&name]), "{name} differs");

@@ -5,7 +5,7 @@
 //! Convolutions compute in the model's `conv_dtype`, dense layers in its `dense_dtype`
 //! (bfloat16 or float32), from float32 weights cast per call as autocast does, so the
 //! optimiser, checkpoints and gradients stay float32. With bfloat16, oneDNN runs them on
-//! the CPU's AMX / AVX512-BF16 units (`bench-act` prints a dense layer's times in both).
+//! the CPU's AMX / AVX512-BF16 units.
 //! Dense layers gain from it only when they are wide (README, Speed): at 200 units the
 //! casts around the matmul cost what it saves.
 use tch::nn::{self, Module};
@@ -95,8 +95,8 @@ fn conv(x: &Tensor, c: &nn::Conv2D, dtype: Kind) -> Tensor {
 }
 
 /// The bias is added outside the transposed convolution: oneDNN computes a transposed
-/// convolution's bias gradient with its slow reference kernel (~4% of a `cpu` pixel step
-/// in `perf`), a broadcast add's gradient is a plain sum.
+/// convolution's bias gradient with its slow reference kernel (README, Speed), while a
+/// broadcast add's gradient is a plain sum.
 fn deconv(x: &Tensor, c: &nn::ConvTranspose2D, dtype: Kind) -> Tensor {
     let y = x.to_kind(dtype).conv_transpose2d(
         &c.ws.to_kind(dtype),
@@ -167,8 +167,7 @@ impl ConvDecoder {
             let last = i == 3;
             let c_out = if last { channels } else { depth << (2 - i) };
             let deconv = nn::conv_transpose2d(&vs / format!("d{i}"), c_in, c_out, 4, cfg);
-            let ln = (!last)
-                .then(|| nn::layer_norm(&vs / format!("n{i}"), vec![c_out], Default::default()));
+            let ln = (!last).then(|| nn::layer_norm(&vs / format!("n{i}"), vec![c_out], Default::default()));
             deconvs.push((deconv, ln));
         }
         ConvDecoder { input, deconvs, start, dtype }
@@ -200,14 +199,9 @@ pub enum ObsNet {
 impl ObsNet {
     pub fn new(vs: nn::Path, obs: &ObsSpec, cfg: &ModelConfig) -> Self {
         match *obs {
-            ObsSpec::Pixels { height, width, channels } => ObsNet::Conv(ConvEncoder::new(
-                vs,
-                height,
-                width,
-                channels,
-                cfg.cnn_depth,
-                cfg.conv_dtype.kind(),
-            )),
+            ObsSpec::Pixels { height, width, channels } => {
+                ObsNet::Conv(ConvEncoder::new(vs, height, width, channels, cfg.cnn_depth, cfg.conv_dtype.kind()))
+            }
             ObsSpec::Vector { dim } => {
                 let (units, layers) = (cfg.mlp_units, cfg.mlp_layers);
                 ObsNet::Mlp(Mlp::new(vs, dim, units, layers, units, cfg.dense_dtype.kind()), units)
@@ -235,9 +229,7 @@ impl Module for ObsNet {
 /// uint8 HWC frames [B, H, W, C] → float NCHW in [-0.5, 0.5]; vectors pass through.
 pub fn preprocess(obs: &Tensor, spec: &ObsSpec) -> Tensor {
     match spec {
-        ObsSpec::Pixels { .. } => {
-            obs.to_kind(tch::Kind::Float).permute([0, 3, 1, 2]) / 255.0 - 0.5
-        }
+        ObsSpec::Pixels { .. } => obs.to_kind(tch::Kind::Float).permute([0, 3, 1, 2]) / 255.0 - 0.5,
         ObsSpec::Vector { .. } => obs.to_kind(tch::Kind::Float),
     }
 }

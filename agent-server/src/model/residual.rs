@@ -57,15 +57,6 @@ pub fn input_dim(action_dim: i64, with_prev: bool) -> i64 {
     }
 }
 
-/// Maps `a ∈ [-1, 1]` affinely onto `[low, high]`, per dimension.
-pub fn to_box(action: &[f32], low: &[f32], high: &[f32]) -> Vec<f32> {
-    action
-        .iter()
-        .zip(low.iter().zip(high))
-        .map(|(a, (l, h))| l + (a.clamp(-1.0, 1.0) + 1.0) * 0.5 * (h - l))
-        .collect()
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -129,11 +120,5 @@ mod tests {
         let with_prev = v(transition_input(&action, &logits, &prev, false, true, true));
         assert_eq!(with_prev, vec![0.5, -0.5, 0.0, 0.0, 1.0, 0.0]);
         assert_eq!(input_dim(3, true), 6);
-    }
-
-    #[test]
-    fn box_mapping_hits_the_bounds() {
-        let _rng = crate::torch_rng_lock();
-        assert_eq!(to_box(&[-1.0, 1.0, 0.0], &[-2.0, 0.0, 1.0], &[2.0, 10.0, 3.0]), vec![-2.0, 10.0, 2.0]);
     }
 }

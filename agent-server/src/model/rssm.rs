@@ -129,10 +129,7 @@ impl Rssm {
 
     /// Prior `p(s_t | s_{t-1}, u_{t-1})` where `u` is the transition's action input.
     pub fn img_step(&self, prev: &State, input_action: &Tensor, sample: bool) -> State {
-        let x = Tensor::cat(&[&prev.stoch, input_action], -1)
-            .apply(&self.img_in)
-            .apply(&self.img_in_ln)
-            .silu();
+        let x = Tensor::cat(&[&prev.stoch, input_action], -1).apply(&self.img_in).apply(&self.img_in_ln).silu();
         let deter = self.gru.step(&x, &prev.deter);
         let (stoch, mean, std) = self.dist(self.prior.forward(&deter), sample);
         State { deter, stoch, mean, std }

@@ -1,28 +1,35 @@
 //! Replay: bytes per stored 64x64x3 step (as replay counts them, and as the process's
 //! resident memory grows) and sequence-sampling throughput.
 //!
-//!   cargo run --release --bin bench-replay -- [--steps 20000] [--episode 500]
+//!   cargo run --release -p reswm-bench --bin bench-replay -- [--steps 20000] [--episode 500]
 use std::time::Instant;
 
-use agent_server::learn::replay::{assemble, EpisodeBuilder, Frames, Replay, Rng};
+use agent_server::learn::replay::{assemble, EpisodeBuilder, Frames, Replay};
+use agent_server::rng::Rng;
 use agent_server::spec::{ActionSpace, EnvSpec, ObsSpec};
 use tch::Device;
 
-#[path = "common/flags.rs"]
-mod flags;
-use flags::arg;
+use clap::Parser;
+use reswm_bench::proc_bytes;
 
-/// Resident set size in bytes, from /proc/self/statm.
+#[derive(Parser)]
+#[command(about = "Replay's bytes per stored step and its sampling throughput")]
+struct Args {
+    /// Steps stored before measuring.
+    #[arg(long, default_value_t = 20000)]
+    steps: usize,
+    /// Steps per episode.
+    #[arg(long, default_value_t = 500)]
+    episode: usize,
+}
+
 fn rss() -> u64 {
-    let statm = std::fs::read_to_string("/proc/self/statm").unwrap_or_default();
-    let pages: u64 = statm.split_whitespace().nth(1).and_then(|p| p.parse().ok()).unwrap_or(0);
-    pages * 4096
+    proc_bytes("VmRSS")
 }
 
 fn main() -> anyhow::Result<()> {
     agent_server::keep_freed_memory();
-    let steps: usize = arg("--steps", "20000").parse()?;
-    let ep_len: usize = arg("--episode", "500").parse()?;
+    let Args { steps, episode: ep_len } = Args::parse();
     let obs = ObsSpec::Pixels { height: 64, width: 64, channels: 3 };
     let a = 6; // cheetah's action dimension: the largest of the cheap dm-control tasks
     let spec = EnvSpec { obs: obs.clone(), action: ActionSpace::Box { low: vec![-1.0; a], high: vec![1.0; a] } };
@@ -46,9 +53,16 @@ fn main() -> anyhow::Result<()> {
     }
     let grown = rss().saturating_sub(before);
     let n = replay.steps() as f64;
-    println!("| replay, {} steps of 64x64x3 uint8 + {a}-dim actions, {ep_len}-step episodes | bytes / step | KiB / step |", n);
+    println!(
+        "| replay, {} steps of 64x64x3 uint8 + {a}-dim actions, {ep_len}-step episodes | bytes / step | KiB / step |",
+        n
+    );
     println!("|---|---:|---:|");
-    println!("| counted by replay (frames, actions, inputs, rewards) | {:.0} | {:.2} |", replay.bytes() as f64 / n, replay.bytes() as f64 / n / 1024.0);
+    println!(
+        "| counted by replay (frames, actions, inputs, rewards) | {:.0} | {:.2} |",
+        replay.bytes() as f64 / n,
+        replay.bytes() as f64 / n / 1024.0
+    );
     println!("| resident memory growth of the process | {:.0} | {:.2} |", grown as f64 / n, grown as f64 / n / 1024.0);
     println!("| one 64x64x3 uint8 frame | {frame_bytes} | {:.2} |", frame_bytes as f64 / 1024.0);
 
@@ -63,7 +77,13 @@ fn main() -> anyhow::Result<()> {
             std::hint::black_box(&batch);
         }
         let per = start.elapsed().as_secs_f64() / iters as f64;
-        println!("| {} episodes | {b} x {l} | {:.2} | {:.0} | {:.0} |", replay.episodes(), per * 1e3, 1.0 / per, (b * l) as f64 / per);
+        println!(
+            "| {} episodes | {b} x {l} | {:.2} | {:.0} | {:.0} |",
+            replay.episodes(),
+            per * 1e3,
+            1.0 / per,
+            (b * l) as f64 / per
+        );
     }
     Ok(())
 }

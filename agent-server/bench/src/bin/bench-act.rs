@@ -2,10 +2,9 @@
 //! gRPC or the engine: the floor under `Act`'s latency. No autograd, `act.threads`
 //! intra-op threads, as the acting thread runs it. Two columns: the whole pass, and
 //! what an `Act` waits for once the engine prepared its step ahead (the prior and
-//! `f'(o_{t-1})`, computed after the previous reply; `ResWm::prepare`). Then a table of
-//! one dense layer's forward in float32 and bfloat16, what `model.dense_dtype` trades.
+//! `f'(o_{t-1})`, computed after the previous reply; `ResWm::prepare`).
 //!
-//!   cargo run --release --bin bench-act -- [--preset cpu] [--iters 300] [--set key=value ...]
+//!   cargo run --release -p reswm-bench --bin bench-act -- [--preset cpu] [--iters 300] [--set key=value ...]
 use std::time::Instant;
 
 use agent_server::config::Config;
@@ -13,15 +12,26 @@ use agent_server::model::{self, ActInput, ActOutput};
 use agent_server::spec::{ActionSpace, EnvSpec, ObsSpec};
 use tch::{Device, Kind, Tensor};
 
-#[path = "common/flags.rs"]
-mod flags;
-use flags::{all, arg, dtype_name, percentile};
+use clap::Parser;
+use reswm_bench::{dtype_name, percentile};
+
+#[derive(Parser)]
+#[command(about = "The acting forward pass alone, whole and prepared ahead")]
+struct Args {
+    #[arg(long, default_value = "cpu")]
+    preset: String,
+    /// Timed passes per row.
+    #[arg(long, default_value_t = 300)]
+    iters: usize,
+    /// Config override (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    sets: Vec<String>,
+}
 
 fn main() -> anyhow::Result<()> {
     agent_server::keep_freed_memory();
-    let preset = arg("--preset", "cpu");
-    let iters: usize = arg("--iters", "300").parse()?;
-    let cfg = Config::load(&preset, None, &all("--set"))?;
+    let Args { preset, iters, sets } = Args::parse();
+    let cfg = Config::load(&preset, None, &sets)?;
     tch::set_num_threads(cfg.act.threads);
     println!(
         "| preset | obs | conv / dense dtype | sessions per pass | whole pass p50 ms | p99 ms | prepared ahead p50 ms | p99 ms | µs per session (prepared, p50) |"
@@ -68,42 +78,7 @@ fn main() -> anyhow::Result<()> {
             );
         }
     }
-    matmuls(iters);
     Ok(())
-}
-
-/// What `model.dense_dtype` trades: one dense layer's forward at a few of the model's
-/// shapes, float32 against bfloat16 (AMX where the CPU has it), on `act.threads` threads.
-fn matmuls(iters: usize) {
-    println!();
-    println!("| dense layer forward, rows x in -> out | f32 ms | bf16 ms (incl. casts in and out) | bf16 ms (matmul alone) |");
-    println!("|---|---:|---:|---:|");
-    for (rows, input, output) in [(1i64, 2048i64, 256i64), (16, 432, 600), (800, 400, 600), (12800, 232, 200)] {
-        let x = Tensor::randn([rows, input], (Kind::Float, Device::Cpu));
-        let w = Tensor::randn([output, input], (Kind::Float, Device::Cpu));
-        let b = Tensor::randn([output], (Kind::Float, Device::Cpu));
-        let (x16, w16, b16) = (x.to_kind(Kind::BFloat16), w.to_kind(Kind::BFloat16), b.to_kind(Kind::BFloat16));
-        let ms = |f: &dyn Fn() -> Tensor| {
-            let mut t: Vec<f64> = (0..iters.min(100) + 5)
-                .map(|_| {
-                    let start = Instant::now();
-                    let _ = std::hint::black_box(f());
-                    start.elapsed().as_secs_f64() * 1e3
-                })
-                .skip(5)
-                .collect();
-            t.sort_by(f64::total_cmp);
-            percentile(&t, 0.5)
-        };
-        let f32 = ms(&|| x.linear(&w, Some(&b)));
-        let cast = ms(&|| {
-            x.to_kind(Kind::BFloat16)
-                .linear(&w.to_kind(Kind::BFloat16), Some(&b.to_kind(Kind::BFloat16)))
-                .to_kind(Kind::Float)
-        });
-        let bf16 = ms(&|| x16.linear(&w16, Some(&b16)));
-        println!("| {rows} x {input} -> {output} | {f32:.3} | {cast:.3} | {bf16:.3} |");
-    }
 }
 
 /// Milliseconds per call of `f` under `no_grad`, sorted, after 20 warm-up calls.

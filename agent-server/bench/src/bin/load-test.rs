@@ -1,26 +1,35 @@
-//! Load test: N concurrent gRPC clients drive one in-process server while its trainer
-//! runs, then the program checks that nothing was lost or reordered and reports Act
-//! latency under that load.
+//! Load test: N concurrent gRPC clients drive one in-process server (the server
+//! `agent-server` runs, on a loopback port) while its trainer runs, then the program
+//! checks that nothing was lost or reordered and reports Act latency under that load.
 //!
-//!   cargo run --release --bin load-test -- [--clients 32] [--steps 1000] [--preset cpu]
+//!   cargo run --release -p reswm-bench --bin load-test -- [--clients 32] [--steps 1000] [--preset cpu]
 //!
 //! Each client's observation is [client, episode, t, 0.5], so every stored episode can
 //! be checked: one client and episode throughout, t = 0, 1, ..., len in order, and the
 //! length that client sent. Episodes end at random lengths (terminated or truncated).
-use std::sync::Arc;
 use std::time::Instant;
 
 use agent_server::config::Config;
-use agent_server::learn::replay::{Frames, Rng};
-use agent_server::pb::{self, agent_client::AgentClient, agent_server::AgentServer};
-use agent_server::service::AgentService;
+use agent_server::learn::replay::Frames;
+use agent_server::pb::{self, agent_client::AgentClient};
+use agent_server::rng::Rng;
+use agent_server::server::{Options, Server};
 use agent_server::stats::Stats;
 use anyhow::{bail, ensure, Result};
-use tonic::transport::server::TcpIncoming;
+use clap::Parser;
+use reswm_bench::percentile;
 
-#[path = "common/flags.rs"]
-mod flags;
-use flags::{arg, percentile};
+#[derive(Parser)]
+#[command(about = "Concurrent clients against one server while it trains: nothing lost or reordered")]
+struct Args {
+    #[arg(long, default_value_t = 32)]
+    clients: usize,
+    /// Env steps per client.
+    #[arg(long, default_value_t = 1000)]
+    steps: usize,
+    #[arg(long, default_value = "cpu")]
+    preset: String,
+}
 
 fn spec() -> pb::EnvSpec {
     pb::EnvSpec {
@@ -85,23 +94,17 @@ fn main() -> Result<()> {
 }
 
 async fn run() -> Result<()> {
-    let n: usize = arg("--clients", "32").parse()?;
-    let steps: usize = arg("--steps", "1000").parse()?;
-    let preset = arg("--preset", "cpu");
+    let Args { clients: n, steps, preset } = Args::parse();
     let cfg = Config::load(&preset, None, &["train.prefill_steps=200".into()])?;
     tch::set_num_threads(1);
-    let stats = Arc::new(Stats::default());
-    let (svc, running) = AgentService::start(&cfg, stats.clone(), None, None);
+    let server = Server::start(Options::new(cfg))?;
+    let (stats, replay) = (server.stats.clone(), server.replay.clone());
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
     let addr = format!("http://{}", listener.local_addr()?);
     let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-    let server = tokio::spawn(
-        tonic::transport::Server::builder()
-            .add_service(AgentServer::new(svc))
-            .serve_with_incoming_shutdown(TcpIncoming::from(listener).with_nodelay(Some(true)), async {
-                stopped.await.ok();
-            }),
-    );
+    let serving = tokio::spawn(server.serve(listener, async {
+        stopped.await.ok();
+    }));
 
     let start = Instant::now();
     let tasks: Vec<_> = (0..n).map(|k| tokio::spawn(client(addr.clone(), k, steps))).collect();
@@ -119,7 +122,7 @@ async fn run() -> Result<()> {
     let mut got: Vec<Vec<usize>> = vec![vec![]; n];
     let mut next_episode = vec![0usize; n];
     {
-        let replay = running.replay.lock().expect("replay lock");
+        let replay = replay.lock().expect("replay lock");
         for ep in replay.iter() {
             let Frames::F32(o) = &ep.obs else { bail!("vector episodes hold floats") };
             let (k, e) = (o[0] as usize, o[1] as usize);
@@ -151,7 +154,6 @@ async fn run() -> Result<()> {
     );
     ensure!(grad > 0, "the trainer did not train during the load test");
     stop.send(()).ok();
-    server.await??;
-    running.join().ok();
+    serving.await??;
     Ok(())
 }

@@ -1,0 +1,80 @@
+//! The agent interface: what the acting engine and the trainer need of an agent family,
+//! so that a second family plugs in without touching the engine, the trainer, the
+//! service or the wire contract. One family today: the ResWM world model with its
+//! Dreamer-style actor-critic ([`dreamer::Dreamer`]).
+pub mod dreamer;
+
+use std::collections::BTreeMap;
+
+use anyhow::Result;
+use tch::Tensor;
+
+use crate::checkpoint::Component;
+use crate::config::Config;
+use crate::learn::replay::Batch;
+use crate::publish::Snapshot;
+use crate::spec::EnvSpec;
+
+/// An agent family: its acting half, its training half, and the name `Status` and
+/// checkpoints give it.
+pub trait Agent: 'static {
+    const NAME: &'static str;
+    type Policy: Policy;
+    type Learner: Learner;
+}
+
+/// One session's step in a batch of `Act`s.
+pub struct Step<'a, M> {
+    /// `o_t` as a [1, ...] tensor (uint8 frames or float32 vectors), already checked.
+    pub obs: Tensor,
+    /// What the session's last step left; `None` at an episode's start.
+    pub memory: Option<&'a M>,
+    /// Take the policy's mode (eval sessions) instead of a sample.
+    pub deterministic: bool,
+}
+
+/// What the policy chose at one step.
+pub struct Choice<M> {
+    /// `a_t` in the policy's space: in (-1, 1) per dimension, or one-hot.
+    pub action: Vec<f32>,
+    /// `δa_t` (the residual logits for discrete actions), as the reply reports it.
+    pub residual: Vec<f32>,
+    /// What replay stores beside the action for training: the transition's input `u_t`.
+    pub input: Vec<f32>,
+    /// What the session carries to its next step.
+    pub memory: M,
+}
+
+/// The acting half, owned by the acting thread (so it need not be `Send`).
+pub trait Policy: Sized {
+    /// What one session carries from one step to the next.
+    type Memory;
+
+    /// A fresh policy for `spec`, initialised from `cfg.seed`, at version 0.
+    fn build(cfg: &Config, spec: &EnvSpec) -> Self;
+    /// Its weights, for the trainer to start from.
+    fn weights(&self) -> Snapshot;
+    /// New weights from the trainer (or a checkpoint), with their version.
+    fn load(&mut self, weights: &Snapshot);
+    fn version(&self) -> u64;
+    fn parameters(&self) -> usize;
+    /// One forward pass for a batch of sessions.
+    fn act(&self, steps: &[Step<'_, Self::Memory>]) -> Vec<Choice<Self::Memory>>;
+    /// Work for these sessions' next steps that needs nothing new from their envs, done
+    /// once the replies are out, while the clients step their envs.
+    fn prepare(&self, _memories: Vec<&mut Self::Memory>) {}
+}
+
+/// The training half, owned by the trainer thread.
+pub trait Learner: Sized + Send {
+    /// A fresh learner for `spec`; with `weights`, it starts from them.
+    fn build(cfg: &Config, spec: &EnvSpec, weights: Option<&Snapshot>) -> Self;
+    fn spec(&self) -> &EnvSpec;
+    /// One gradient step on a replayed batch; returns what it reports (loss terms,
+    /// gradient norms, `time/*` phases).
+    fn train_step(&mut self, batch: &Batch) -> Result<BTreeMap<String, f64>>;
+    fn snapshot(&self, version: u64) -> Snapshot;
+    /// The state a checkpoint holds, by name.
+    fn components(&self) -> Vec<(&'static str, &dyn Component)>;
+    fn components_mut(&mut self) -> Vec<(&'static str, &mut dyn Component)>;
+}

@@ -1,0 +1,223 @@
+//! The session state machine. A session opens with its env's spec, then alternates
+//! `Act` (answered: it owes an `Observe`) and `Observe` (it may act again; at an
+//! episode's end its memory is cleared). `Close` ends it; so does silence for
+//! `act.session_idle_s` (its client is gone). Either way the episode it left unfinished
+//! is stored as truncated, up to its last complete transition.
+use std::collections::{HashMap, HashSet};
+use std::time::{Duration, Instant};
+
+use super::recorder::{frames, Recorder};
+use super::{Engine, TransitionIn};
+use crate::agent::Agent;
+use crate::error::Error;
+use crate::spec::EnvSpec;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Phase {
+    /// Ready for an `Act`.
+    Ready,
+    /// An `Act` was answered and its `Observe` has not come yet.
+    AwaitingObserve,
+}
+
+pub struct Session<M> {
+    pub eval: bool,
+    pub phase: Phase,
+    /// What the policy carries to the next step; `None` at an episode's start.
+    pub memory: Option<M>,
+    /// The episode being recorded; `None` for eval sessions, which store nothing.
+    pub recorder: Option<Recorder>,
+    /// When a call last named this session.
+    last_call: Instant,
+}
+
+impl<M> Session<M> {
+    /// An `Act` was answered with `memory` to carry on.
+    pub fn acted(&mut self, memory: M) {
+        self.memory = Some(memory);
+        self.phase = Phase::AwaitingObserve;
+        self.last_call = Instant::now();
+    }
+
+    /// Its `Observe` came; an episode's end clears the memory.
+    fn observed(&mut self, episode_over: bool) {
+        self.phase = Phase::Ready;
+        self.last_call = Instant::now();
+        if episode_over {
+            self.memory = None;
+        }
+    }
+}
+
+/// The open sessions, by id.
+pub struct Sessions<M> {
+    open: HashMap<u64, Session<M>>,
+    next_id: u64,
+}
+
+impl<M> Default for Sessions<M> {
+    fn default() -> Self {
+        Sessions { open: HashMap::new(), next_id: 1 }
+    }
+}
+
+impl<M> Sessions<M> {
+    fn open(&mut self, eval: bool, recorder: Option<Recorder>) -> u64 {
+        let id = self.next_id;
+        self.next_id += 1;
+        let session = Session { eval, phase: Phase::Ready, memory: None, recorder, last_call: Instant::now() };
+        self.open.insert(id, session);
+        id
+    }
+
+    pub fn get(&self, id: u64) -> Result<&Session<M>, Error> {
+        self.open.get(&id).ok_or_else(|| unknown(id))
+    }
+
+    pub fn get_mut(&mut self, id: u64) -> Result<&mut Session<M>, Error> {
+        self.open.get_mut(&id).ok_or_else(|| unknown(id))
+    }
+
+    pub fn len(&self) -> usize {
+        self.open.len()
+    }
+
+    /// The memories of `ids` that have one (in no particular order).
+    pub fn memories(&mut self, ids: &HashSet<u64>) -> Vec<&mut M> {
+        self.open.iter_mut().filter(|(id, _)| ids.contains(id)).filter_map(|(_, s)| s.memory.as_mut()).collect()
+    }
+
+    /// Whether an open session outside `batch` could still send an Act now.
+    pub fn others_may_act(&self, batch: &HashSet<u64>) -> bool {
+        self.open.iter().any(|(id, s)| s.phase == Phase::Ready && !batch.contains(id))
+    }
+
+    fn idle(&self, limit: Duration) -> Vec<u64> {
+        self.open.iter().filter(|(_, s)| s.last_call.elapsed() >= limit).map(|(id, _)| *id).collect()
+    }
+}
+
+impl<M> Session<M> {
+    /// An `Act` is allowed now.
+    pub fn check_act(&self, id: u64) -> Result<(), Error> {
+        match self.phase {
+            Phase::Ready => Ok(()),
+            Phase::AwaitingObserve => Err(Error::precondition(format!(
+                "session {id}: Act again before Observe reported the last action's outcome"
+            ))),
+        }
+    }
+
+    fn check_observe(&self, id: u64) -> Result<(), Error> {
+        match self.phase {
+            Phase::AwaitingObserve => Ok(()),
+            Phase::Ready => Err(Error::precondition(format!(
+                "session {id}: Observe without an Act before it (each Act is followed by one Observe)"
+            ))),
+        }
+    }
+}
+
+pub fn unknown(session: u64) -> Error {
+    Error::NotFound(format!("no open session {session}"))
+}
+
+/// The lifecycle commands.
+impl<A: Agent> Engine<A> {
+    pub(super) fn open(&mut self, spec: EnvSpec, eval: bool) -> Result<(u64, EnvSpec), Error> {
+        match &self.acting {
+            Some(acting) if acting.spec != spec => {
+                return Err(Error::precondition(format!(
+                    "this server holds a model for [{}]; the session's env spec is [{}]",
+                    acting.spec, spec
+                )))
+            }
+            Some(_) => {}
+            None => self.install(&spec, None),
+        }
+        let recorder = (!eval).then(|| Recorder::new(&spec.obs, self.cfg.replay.max_episode_steps));
+        let id = self.sessions.open(eval, recorder);
+        self.store.count_sessions(self.sessions.len());
+        Ok((id, spec))
+    }
+
+    pub(super) fn close(&mut self, session: u64) -> Result<(), Error> {
+        self.end_session(session).ok_or_else(|| unknown(session))
+    }
+
+    /// Removes a session and stores what it left unfinished.
+    fn end_session(&mut self, id: u64) -> Option<()> {
+        let session = self.sessions.open.remove(&id)?;
+        self.store.count_sessions(self.sessions.len());
+        if let Some(partial) = session.recorder.and_then(Recorder::into_partial) {
+            tracing::debug!(session = id, steps = partial.len(), "stored a partial episode as truncated");
+            self.store.add(partial);
+        }
+        Some(())
+    }
+
+    /// Closes the sessions no call has named for `act.session_idle_s` (their client is gone).
+    pub(super) fn reap_idle(&mut self) {
+        self.last_reap = Instant::now();
+        let limit = self.cfg.act.session_idle_s;
+        if limit == 0 {
+            return;
+        }
+        for id in self.sessions.idle(Duration::from_secs(limit)) {
+            tracing::info!(session = id, "reclaiming a session idle for {limit} s");
+            self.end_session(id);
+            self.store.count_reclaimed();
+        }
+    }
+
+    /// Checks every transition before any state changes, so a bad call changes nothing.
+    pub(super) fn observe(&mut self, items: Vec<TransitionIn>) -> Result<u64, Error> {
+        let spec = &self.acting.as_ref().ok_or_else(|| Error::precondition("no session is open"))?.spec;
+        if items.is_empty() {
+            return Err(Error::invalid("Observe needs at least one transition"));
+        }
+        let ids: Vec<u64> = items.iter().map(|t| t.session).collect();
+        if ids.iter().collect::<HashSet<_>>().len() != ids.len() {
+            return Err(Error::invalid("a session appears twice in one Observe"));
+        }
+        for t in &items {
+            let id = t.session;
+            self.sessions.get(id)?.check_observe(id)?;
+            if !t.reward.is_finite() {
+                return Err(Error::invalid(format!("session {id}: reward must be finite, got {}", t.reward)));
+            }
+            match (&t.final_obs, t.terminated || t.truncated) {
+                (Some(o), true) => spec.obs.check(o).map_err(|e| e.for_session(id))?,
+                (None, true) => {
+                    return Err(Error::invalid(format!(
+                        "session {id}: the transition that ends an episode must carry final_observation"
+                    )))
+                }
+                (Some(_), false) => {
+                    return Err(Error::invalid(format!(
+                        "session {id}: final_observation is only sent when terminated or truncated"
+                    )))
+                }
+                (None, false) => {}
+            }
+        }
+        let mut finished = Vec::new();
+        for t in items {
+            let over = t.terminated || t.truncated;
+            let s = self.sessions.get_mut(t.session).expect("checked");
+            s.observed(over);
+            if let Some(recorder) = &mut s.recorder {
+                self.store.count_step();
+                recorder.reward(t.reward);
+                if over {
+                    let final_obs = frames(t.final_obs.expect("checked"));
+                    finished.push(recorder.finish(final_obs, t.terminated, t.truncated));
+                }
+            }
+        }
+        for episode in finished {
+            self.store.add(episode);
+        }
+        Ok(self.store.steps_ingested())
+    }
+}

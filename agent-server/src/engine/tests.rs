@@ -1,0 +1,105 @@
+use std::sync::Mutex;
+
+use tch::{Device, Kind, Tensor};
+
+use super::*;
+use crate::agent::dreamer::Dreamer;
+use crate::learn::replay::Replay;
+use crate::learn::trainer::Request;
+use crate::model::{self, ActInput};
+use crate::rng::Rng;
+use crate::spec::{ActionSpace, ObsSpec};
+use crate::stats::Stats;
+
+fn store() -> Store {
+    Store { replay: Arc::new(Mutex::new(Replay::new(10_000))), stats: Arc::new(Stats::default()) }
+}
+
+/// Polling waits for a command that comes soon, and not at all while the trainer is
+/// inside a gradient step.
+#[test]
+fn polling_catches_a_prompt_command_and_yields_to_a_busy_trainer() {
+    let mut cfg = Config::preset("tiny").unwrap();
+    cfg.act.poll_us = 2_000_000;
+    let (trainer, _requests) = TrainerHandle::detached();
+    let publication = Arc::new(Publication::default());
+    let engine = Engine::<Dreamer>::new(cfg, store(), publication.clone(), trainer);
+    let (tx, rx) = mpsc::channel();
+    let sender = std::thread::spawn(move || {
+        std::thread::sleep(Duration::from_millis(20));
+        let (reply, _) = oneshot::channel();
+        tx.send(Command::Close { session: 9, reply }).unwrap();
+        tx
+    });
+    let start = Instant::now();
+    assert!(matches!(engine.poll(&rx), Some(Command::Close { session: 9, .. })));
+    assert!(start.elapsed() < Duration::from_millis(1000), "{:?}", start.elapsed());
+    let _tx = sender.join().unwrap();
+    publication.set_trainer_busy(true);
+    let start = Instant::now();
+    assert!(engine.poll(&rx).is_none());
+    assert!(start.elapsed() < Duration::from_millis(100), "polled {:?} beside a busy trainer", start.elapsed());
+}
+
+/// Acting with steps prepared ahead computes what the model's whole acting pass
+/// computes, step after step, and a prepared step is redone when new weights arrive
+/// between two Acts (else step 3 would mix old and new weights).
+#[test]
+fn prepared_steps_match_the_full_acting_pass_across_new_weights() {
+    let _rng = crate::torch_rng_lock();
+    let cfg = Config::preset("tiny").unwrap();
+    let spec = EnvSpec {
+        obs: ObsSpec::Pixels { height: 16, width: 16, channels: 3 },
+        action: ActionSpace::Box { low: vec![-1.0; 2], high: vec![1.0; 2] },
+    };
+    let publication = Arc::new(Publication::default());
+    let (trainer, requests) = TrainerHandle::detached();
+    let (engine, thread) = Engine::<Dreamer>::spawn(cfg.clone(), store(), publication.clone(), trainer, None);
+    let rt = tokio::runtime::Builder::new_current_thread().build().unwrap();
+    let (id, _) = rt.block_on(engine.call(|reply| Command::Open { spec: spec.clone(), eval: true, reply })).unwrap();
+    let Ok(Request::Start { weights, .. }) = requests.recv() else { panic!("no Start") };
+    let (vs, reference) = model::build(&cfg.model, &spec, Device::Cpu);
+    weights.load_into(&vs);
+
+    let mut rng = Rng::new(5);
+    let frames: Vec<Vec<u8>> = (0..6).map(|_| (0..16 * 16 * 3).map(|_| rng.below(256) as u8).collect()).collect();
+    let as_tensor = |f: &[u8]| Tensor::from_slice(f).view([1, 16, 16, 3]);
+    let mut state = reference.rssm.initial(1, Device::Cpu);
+    let zeros = || Tensor::zeros([1, 2], (Kind::Float, Device::Cpu));
+    let (mut prev_input, mut prev_action) = (zeros(), zeros());
+    let mut prev_obs = as_tensor(&frames[0]);
+    publication.resume_at(6);
+    for (t, frame) in frames.iter().enumerate() {
+        if t == 3 {
+            tch::no_grad(|| {
+                for mut w in vs.trainable_variables() {
+                    let _ = w.g_add_(&(w.randn_like() * 0.1));
+                }
+            });
+            assert_eq!(publication.publish(|v| Snapshot::of(&vs, v)), 7);
+        }
+        let obs = RawObs { shape: vec![16, 16, 3], uint8: frame.clone(), float: vec![] };
+        let got = rt.block_on(engine.call(|reply| Command::Act { items: vec![(id, obs)], reply })).unwrap();
+        let o = as_tensor(frame);
+        let want = tch::no_grad(|| {
+            reference.act(&ActInput {
+                obs: &o,
+                prev_obs: &prev_obs,
+                prev_state: &state,
+                prev_input: &prev_input,
+                prev_action: &prev_action,
+                deterministic: &Tensor::from_slice(&[true]),
+            })
+        });
+        let want_action: Vec<f32> = want.action.view([-1]).try_into().unwrap();
+        for (g, w) in got[0].action.iter().zip(&want_action) {
+            assert!((g - w).abs() < 1e-5, "step {t}: engine {:?}, model {want_action:?}", got[0].action);
+        }
+        assert_eq!(got[0].version, if t < 3 { 0 } else { 7 });
+        (state, prev_input, prev_action, prev_obs) = (want.state, want.input, want.action, o);
+        let step = TransitionIn { session: id, reward: 0.0, terminated: false, truncated: false, final_obs: None };
+        rt.block_on(engine.call(|reply| Command::Observe { items: vec![step], reply })).unwrap();
+    }
+    drop(engine);
+    thread.join().unwrap();
+}

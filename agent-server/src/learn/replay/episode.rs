@@ -1,0 +1,112 @@
+//! Episodes: a finished one as replay stores it, and the builder the acting engine fills
+//! step by step.
+use super::Frames;
+use crate::spec::ObsSpec;
+
+/// One finished episode: `len` transitions and `len + 1` observations.
+/// Step t holds `o_t`, the action `a_t` chosen at it, the transition input `u_t`
+/// (δa_t for the continuous residual variants) and the reward `r_t` that followed.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Episode {
+    pub obs: Frames,
+    pub actions: Vec<f32>,
+    pub inputs: Vec<f32>,
+    pub rewards: Vec<f32>,
+    pub terminated: bool,
+    pub truncated: bool,
+}
+
+impl Episode {
+    pub fn len(&self) -> usize {
+        self.rewards.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.rewards.is_empty()
+    }
+
+    pub fn bytes(&self) -> usize {
+        self.obs.bytes() + 4 * (self.actions.len() + self.inputs.len() + self.rewards.len())
+    }
+}
+
+/// An episode in progress, as the acting engine collects it step by step.
+#[derive(Debug)]
+pub struct EpisodeBuilder {
+    obs: Frames,
+    actions: Vec<f32>,
+    inputs: Vec<f32>,
+    rewards: Vec<f32>,
+    /// Observations pushed (one per Act).
+    steps: usize,
+}
+
+impl EpisodeBuilder {
+    pub fn new(obs: &ObsSpec) -> Self {
+        EpisodeBuilder { obs: Frames::empty_for(obs), actions: vec![], inputs: vec![], rewards: vec![], steps: 0 }
+    }
+
+    /// `o_t` and what was chosen at it.
+    pub fn push_step(&mut self, obs: &Frames, action: &[f32], input: &[f32]) {
+        self.obs.extend(obs);
+        self.actions.extend_from_slice(action);
+        self.inputs.extend_from_slice(input);
+        self.steps += 1;
+    }
+
+    /// The reward that followed the last step.
+    pub fn push_reward(&mut self, reward: f32) {
+        self.rewards.push(reward);
+    }
+
+    /// Complete transitions so far.
+    pub fn len(&self) -> usize {
+        self.rewards.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.rewards.is_empty()
+    }
+
+    /// Appends the last observation `o_T` and stores nothing more.
+    pub fn finish(mut self, final_obs: Frames, terminated: bool, truncated: bool) -> Episode {
+        self.obs.extend(&final_obs);
+        self.seal(terminated, truncated)
+    }
+
+    /// An episode cut short (its client closed the session or vanished), as its complete
+    /// transitions, truncated; `None` without one. After an Act the action has no
+    /// outcome yet, so it goes; after an Observe the next observation never came, so
+    /// the last transition goes.
+    pub fn into_partial(mut self) -> Option<Episode> {
+        let (steps, r) = (self.steps, self.rewards.len());
+        let keep = if steps > r { r } else { r.saturating_sub(1) };
+        if keep == 0 {
+            return None;
+        }
+        let per_step = |n: usize| n / steps;
+        let (a, u, o) = (per_step(self.actions.len()), per_step(self.inputs.len()), per_step(self.obs.len()));
+        self.actions.truncate(keep * a);
+        self.inputs.truncate(keep * u);
+        self.rewards.truncate(keep);
+        self.obs.truncate((keep + 1) * o);
+        Some(self.seal(false, true))
+    }
+
+    /// The buffers grew by doubling; shrinking them keeps replay at its nominal bytes
+    /// per step instead of up to twice that.
+    fn seal(mut self, terminated: bool, truncated: bool) -> Episode {
+        self.obs.shrink_to_fit();
+        for v in [&mut self.actions, &mut self.inputs, &mut self.rewards] {
+            v.shrink_to_fit();
+        }
+        Episode {
+            obs: self.obs,
+            actions: self.actions,
+            inputs: self.inputs,
+            rewards: self.rewards,
+            terminated,
+            truncated,
+        }
+    }
+}

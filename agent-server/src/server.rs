@@ -1,0 +1,159 @@
+//! The server: the trainer and acting threads behind the gRPC service, served on a
+//! listener until a shutdown signal, then stopped in order (the trainer writes its final
+//! checkpoint). `agent-server` parses flags and calls [`run`]; the load test and the
+//! integration tests run the same server.
+use std::future::Future;
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::Duration;
+
+use anyhow::{Context, Result};
+use tokio::net::TcpListener;
+use tonic::service::interceptor::InterceptedService;
+use tonic::transport::server::TcpIncoming;
+
+use crate::agent::dreamer::Dreamer;
+use crate::agent::{Agent, Learner};
+use crate::auth;
+use crate::checkpoint;
+use crate::config::Config;
+use crate::engine::{Engine, Store};
+use crate::learn::replay::Replay;
+use crate::learn::trainer::{self, Trainer};
+use crate::pb::agent_server::AgentServer;
+use crate::pb::TrainerState;
+use crate::publish::Publication;
+use crate::service::AgentService;
+use crate::stats::Stats;
+
+/// Everything a server is started with, besides its listener.
+#[derive(Debug, Clone)]
+pub struct Options {
+    pub cfg: Config,
+    /// Where checkpoints go; a folder that holds one is resumed from.
+    pub checkpoint_dir: Option<PathBuf>,
+    /// The shared token every Agent call must carry, where set.
+    pub token: Option<String>,
+    /// Largest request decoded; bigger ones get OUT_OF_RANGE.
+    pub max_message_bytes: usize,
+}
+
+impl Options {
+    pub fn new(cfg: Config) -> Self {
+        Options { cfg, checkpoint_dir: None, token: None, max_message_bytes: 64 << 20 }
+    }
+}
+
+/// Serves on `listener` until `shutdown` resolves, then stops the threads.
+pub async fn run(listener: TcpListener, options: Options, shutdown: impl Future<Output = ()>) -> Result<()> {
+    Server::start(options)?.serve(listener, shutdown).await
+}
+
+/// A started server, before it serves: its threads run, and the replay store and the
+/// counters can be looked at (the load test checks what was stored).
+pub struct Server {
+    service: AgentService,
+    options: Options,
+    pub stats: Arc<Stats>,
+    pub replay: Arc<Mutex<Replay>>,
+    trainer: Trainer,
+    acting: JoinHandle<()>,
+}
+
+impl Server {
+    /// Resumes from the checkpoint folder's latest checkpoint, if it has one, and starts
+    /// the trainer and the acting engine over one replay store and weight publication.
+    pub fn start(options: Options) -> Result<Server> {
+        Self::start_agent::<Dreamer>(options)
+    }
+
+    fn start_agent<A: Agent>(options: Options) -> Result<Server> {
+        let cfg = &options.cfg;
+        let stats = Arc::new(Stats::default());
+        let publication = Arc::new(Publication::default());
+        let latest = options.checkpoint_dir.as_deref().map(checkpoint::latest).transpose()?.flatten();
+        let resumed = match latest {
+            Some(path) => {
+                let run = trainer::resume::<A>(&path, cfg)?;
+                tracing::info!("resuming from {}: {:?}", path.display(), run.counters);
+                stats.restore(&run.counters);
+                publication.resume_at(run.counters.model_version);
+                Some(run)
+            }
+            None => None,
+        };
+        let acting_start =
+            resumed.as_ref().map(|r| (r.learner.spec().clone(), r.learner.snapshot(r.counters.model_version)));
+        let replay = Arc::new(Mutex::new(Replay::new(cfg.replay.capacity_steps)));
+        let (trainer, handle) = Trainer::spawn::<A>(
+            cfg.clone(),
+            options.checkpoint_dir.clone(),
+            resumed,
+            replay.clone(),
+            stats.clone(),
+            publication.clone(),
+        );
+        let store = Store { replay: replay.clone(), stats: stats.clone() };
+        let (engine, acting) = Engine::<A>::spawn(cfg.clone(), store, publication, handle.clone(), acting_start);
+        let service = AgentService::new(engine, handle, stats.clone(), cfg.clone(), A::NAME);
+        Ok(Server { service, options, stats, replay, trainer, acting })
+    }
+
+    /// Serves until `shutdown`, then stops accepting calls, lets the trainer finish its
+    /// step and write its final checkpoint, and joins both threads. Logs
+    /// `listening on ADDR` (tests and scripts wait for that line) once ready.
+    pub async fn serve(self, listener: TcpListener, shutdown: impl Future<Output = ()>) -> Result<()> {
+        let Server { service, options, stats, trainer, acting, .. } = self;
+        let (health, health_service) = tonic_health::server::health_reporter();
+        let reporting = tokio::spawn(report_health(health, stats));
+        tracing::info!("listening on {}", listener.local_addr()?);
+        let served = tonic::transport::Server::builder()
+            // Health stays open to probes without the token; it tells only SERVING or not.
+            .add_service(health_service)
+            .add_service(InterceptedService::new(
+                AgentServer::new(service).max_decoding_message_size(options.max_message_bytes),
+                auth::CheckToken::new(options.token),
+            ))
+            .serve_with_incoming_shutdown(incoming(listener), shutdown)
+            .await;
+        reporting.abort();
+        tracing::info!("shutting down: joining the trainer");
+        // The service, and with it the engine's last handle, is gone once serving ends.
+        trainer.join();
+        let acting = acting.join();
+        served.context("serving")?;
+        if acting.is_err() {
+            anyhow::bail!("the acting thread panicked");
+        }
+        tracing::info!("trainer joined; bye");
+        Ok(())
+    }
+}
+
+/// Standard gRPC health (grpc.health.v1): SERVING for "" and "reswm.v1.Agent" while the
+/// trainer is alive, NOT_SERVING once it has failed (acting still answers, but a run
+/// whose training stopped should not look healthy to a probe).
+async fn report_health(health: tonic_health::server::HealthReporter, stats: Arc<Stats>) {
+    use tonic_health::ServingStatus;
+    let mut last = None;
+    let mut tick = tokio::time::interval(Duration::from_millis(250));
+    loop {
+        tick.tick().await;
+        let status = match stats.trainer().state {
+            TrainerState::Failed => ServingStatus::NotServing,
+            _ => ServingStatus::Serving,
+        };
+        if last != Some(status) {
+            health.set_service_status("", status).await;
+            health.set_service_status(<AgentServer<AgentService> as tonic::server::NamedService>::NAME, status).await;
+            last = Some(status);
+        }
+    }
+}
+
+/// Accepted connections with TCP_NODELAY: without it, a reply's small second write
+/// waits for the client's delayed ACK (Linux delays it up to 40 ms).
+fn incoming(listener: TcpListener) -> TcpIncoming {
+    TcpIncoming::from(listener).with_nodelay(Some(true))
+}
