@@ -2,24 +2,25 @@
 import time
 
 import numpy as np
+from gymnasium.wrappers import TimeLimit
+
+from reswm_client.driver import Driver
 
 TANH_ATOL = 2e-6
 
 
 def run_episode(agent, env, seed, max_steps=None):
-    """One episode; returns per-step (server action record, env action) and the return."""
-    records, ret = [], 0.0
-    obs, _ = env.reset(seed=seed)
-    while True:
-        action = agent.act(obs)
-        records.append((agent.last, action))
-        obs, reward, terminated, truncated, _ = env.step(action)
-        ret += reward
-        if max_steps is not None and len(records) >= max_steps:
-            truncated = True
-        agent.observe(obs, reward, terminated, truncated)
-        if terminated or truncated:
-            return records, ret
+    """One episode (cut at ``max_steps``, reported as truncated); returns per-step
+    (server action record, env action) and the return."""
+    if max_steps is not None:
+        env = TimeLimit(env, max_steps)
+    driver = Driver(env, agent)
+    records, returns = [], []
+    driver.on_step(lambda step: records.append((agent.last, step.action)))
+    driver.on_episode(lambda ep: returns.append(ep.ret))
+    driver.reset(seed=seed)
+    driver(episodes=1)
+    return records, returns[0]
 
 
 def assert_residual_chain(records):

@@ -7,10 +7,13 @@ import numpy as np
 import pytest
 
 import reswm_envs
+from helpers import run_episode, wait_for_gradient_steps
+
+# What every checkpoint folder holds: the learner's components, the trainer's, and what
+# the checkpoint is of.
+FILES = {"weights.ot", "optim_model.ot", "optim_actor.ot", "optim_critic.ot", "state.toml", "meta.toml", "config.toml"}
 from reswm_client import AgentClient
 from reswm_client._proto import agent_pb2 as pb
-
-from helpers import run_episode, wait_for_gradient_steps
 
 
 def train_a_little(client, steps=200, min_gradient_steps=10):
@@ -35,7 +38,7 @@ def test_save_over_rpc_and_resume_after_restart(server_factory, tmp_path):
         reply = c.save_checkpoint()
         path = pathlib.Path(reply.path)
         assert path.parent == ckpt and reply.gradient_steps >= 10
-        assert {"weights.ot", "optim.ot", "meta.toml", "config.toml"} <= {p.name for p in path.iterdir()}
+        assert FILES <= {p.name for p in path.iterdir()}
         assert (ckpt / "latest").read_text().strip() == path.name
     server.stop()  # SIGTERM writes a final checkpoint
     assert server.wait_for("checkpoint .* at gradient step", timeout=1)
@@ -100,7 +103,9 @@ def test_a_checkpoint_of_another_model_is_refused_at_start(server_factory, tmp_p
 def _latest_meta(ckpt):
     import tomllib
     name = (ckpt / "latest").read_text().strip()
-    return name, tomllib.loads((ckpt / name / "meta.toml").read_text())["counters"]
+    state = tomllib.loads((ckpt / name / "state.toml").read_text())
+    assert {"weights", "optim_model", "return_norm", "sampler", "counters"} <= state.keys()
+    return name, state["counters"]
 
 
 def test_kill_9_during_training_resumes_from_the_last_checkpoint(server_factory, tmp_path):
@@ -116,7 +121,7 @@ def test_kill_9_during_training_resumes_from_the_last_checkpoint(server_factory,
     name, counters = _latest_meta(ckpt)
     assert counters["gradient_steps"] >= 10 and counters["gradient_steps"] % 5 == 0
     # `latest` only ever names a complete folder; temporaries are never picked.
-    assert {"weights.ot", "optim.ot", "meta.toml", "config.toml"} <= {p.name for p in (ckpt / name).iterdir()}
+    assert FILES <= {p.name for p in (ckpt / name).iterdir()}
     traces = []
     for _ in range(2):
         again = server_factory(args=args)  # replay is empty after a restart: no training

@@ -13,7 +13,8 @@ def sweep_args(root):
 
 
 def test_sweep_writes_run_folders_resumes_and_reports(tmp_path, capsys):
-    assert experiment.main(sweep_args(tmp_path)) == 0
+    # Both runs side by side, each in a process of its own.
+    assert experiment.main(sweep_args(tmp_path) + ["--parallel", "2"]) == 0
     summaries = sorted(tmp_path.rglob("summary.json"))
     assert [p.parent.parent.name for p in summaries] == ["absolute", "full"]
     for path in summaries:

@@ -1,4 +1,5 @@
-"""``make("family/name", **kwargs)``: the one way to build an env of this package."""
+"""``make("family/name", **kwargs)``: the one way to build an env of this package;
+``make_env`` takes any id, passing those of other families to ``gymnasium.make``."""
 from __future__ import annotations
 
 import gymnasium as gym
@@ -28,6 +29,8 @@ def make(env_id: str, **kwargs) -> gym.Env:
     return AtariEnv(name, **kwargs)
 
 
-def names() -> list[str]:
-    """Examples of valid ids, one per family."""
-    return ["dmc/cartpole-swingup", "atari/pong"]
+def make_env(env_id: str, **kwargs) -> gym.Env:
+    """``dmc/...`` and ``atari/...`` from this package, any other id from gymnasium."""
+    if env_id.split("/", 1)[0] in _FAMILIES:
+        return make(env_id, **kwargs)
+    return gym.make(env_id, **kwargs)

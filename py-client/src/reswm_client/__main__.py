@@ -5,7 +5,8 @@ import argparse
 import sys
 
 from reswm_client.client import AgentClient
-from reswm_client.runner import env_kwargs, make_env, run
+from reswm_client.runner import env_kwargs, run
+from reswm_envs import make_env
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -18,10 +18,12 @@ import os
 import pathlib
 import time
 
+import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
 from reswm_client.client import AgentClient
+from reswm_client.driver import Driver, RandomAgent
 from reswm_client.server import LocalServer
 
 OBS = spaces.Box(0, 255, (64, 64, 3), np.uint8)
@@ -38,17 +40,47 @@ def _pct(ms: list[float]) -> tuple[float, float]:
     return float(np.percentile(a, 50)), float(np.percentile(a, 99))
 
 
+class _Frames(gym.Env):
+    """Cycles through fixed frames: an env that costs nothing to step. Episodes are
+    truncated every ``end_every`` steps (never, without it)."""
+
+    observation_space = OBS
+    action_space = ACT
+
+    def __init__(self, frames: list[np.ndarray], end_every: int | None = None):
+        self.frames, self.end_every, self.t = frames, end_every, 0
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        return self.frames[self.t % len(self.frames)], {}
+
+    def step(self, action):
+        self.t += 1
+        done = self.end_every is not None and self.t % self.end_every == 0
+        return self.frames[self.t % len(self.frames)], 0.0, False, done, {}
+
+
+class _Timed:
+    """An agent whose ``act`` calls are timed, in milliseconds."""
+
+    def __init__(self, agent):
+        self.agent, self.ms = agent, []
+
+    def act(self, obs):
+        start = time.perf_counter()
+        action = self.agent.act(obs)
+        self.ms.append((time.perf_counter() - start) * 1e3)
+        return action
+
+    def observe(self, *args):
+        return self.agent.observe(*args)
+
+
 def _time_acts(agent, frames, n: int, end_every: int | None = None) -> list[float]:
     """``n`` timed Acts, each followed by an untimed Observe; episodes end every ``end_every`` steps."""
-    out = []
-    for t in range(n):
-        obs = frames[t % len(frames)]
-        start = time.perf_counter()
-        agent.act(obs)
-        out.append((time.perf_counter() - start) * 1e3)
-        done = end_every is not None and (t + 1) % end_every == 0
-        agent.observe(frames[(t + 1) % len(frames)], 0.0, False, done)
-    return out
+    timed = _Timed(agent)
+    Driver(_Frames(frames, end_every), timed)(steps=n)
+    return timed.ms
 
 
 def _latency_once(preset: str, n: int, sets: list[str]) -> dict[str, list[float]]:
@@ -91,7 +123,7 @@ def latency(preset: str, n: int, repeat: int = 1, sets: list[str] = ()) -> None:
         ("alone", "Act, trainer idle"),
         ("training", "Act, trainer running"),
     ]:
-        p50s, p99s = zip(*(_pct(r[key]) for r in runs))
+        p50s, p99s = zip(*(_pct(r[key]) for r in runs), strict=True)
         cell = lambda xs: f"{np.median(xs):.2f}" + (f" ({min(xs):.2f}-{max(xs):.2f})" if repeat > 1 else "")
         print(f"| {label} | {cell(p50s)} | {cell(p99s)} |")
 
@@ -121,7 +153,8 @@ def throughput(preset: str, steps: int, clients=(1, 8, 32)) -> None:
     most actions/s any number of such clients can reach, whatever the batching does."""
     cores = len(os.sched_getaffinity(0))
     print(f"\n| concurrent clients (processes), preset {preset} | actions / s (all) | vs 1 client | Act p50 ms | Act p99 ms "
-          f"| sessions per forward pass | client CPU ms / step | server CPU ms / step | CPU-bound ceiling, actions / s ({cores} cores) |")
+          f"| sessions per forward pass | client CPU ms / step | server CPU ms / step "
+          f"| CPU-bound ceiling, actions / s ({cores} cores) |")
     print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     base = None
     ctx = mp.get_context("spawn")
@@ -157,28 +190,23 @@ def throughput(preset: str, steps: int, clients=(1, 8, 32)) -> None:
 
 
 def client_loop(preset: str, steps: int, env_id: str = "dmc/cartpole-swingup") -> None:
-    from reswm_client.runner import make_env
+    from reswm_envs import make_env
 
     env = make_env(env_id)
-    env.reset(seed=0)
+    driver = Driver(env, RandomAgent(env.action_space, 0))
+    driver.reset(seed=0)
     t0 = time.perf_counter()
-    for _ in range(steps):
-        _, _, term, trunc, _ = env.step(env.action_space.sample())
-        if term or trunc:
-            env.reset()
+    driver(steps=steps)
     raw = steps / (time.perf_counter() - t0)
     with LocalServer(preset=preset) as server, AgentClient(server.address) as c:
         agent = c.open_session(env.observation_space, env.action_space)
         obs, _ = env.reset(seed=0)
         agent.act(obs)  # the model is built before timing
         agent.observe(obs, 0.0, False, True)
-        obs, _ = env.reset(seed=1)
+        driver = Driver(env, agent)
+        driver.reset(seed=1)
         t0 = time.perf_counter()
-        for _ in range(steps):
-            obs, reward, term, trunc, _ = env.step(agent.act(obs))
-            agent.observe(obs, reward, term, trunc)
-            if term or trunc:
-                obs, _ = env.reset()
+        driver(steps=steps)
         served = steps / (time.perf_counter() - t0)
     rep = getattr(env.unwrapped, "action_repeat", None) or getattr(env, "action_repeat", 1)
     print(f"\n| {env_id}, pixels 64x64x3, action repeat {rep}, {steps} agent steps | agent steps / s | ms / step |")

@@ -17,8 +17,8 @@ session id. ``agent.last`` holds what the server said about the last action:
 from __future__ import annotations
 
 import os
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
-from typing import Iterable, Sequence
 
 import grpc
 import numpy as np
@@ -79,11 +79,10 @@ def encode_obs(obs: np.ndarray) -> pb.Observation:
 class Session:
     """One env's session on the server: ``act`` then ``observe``, step after step."""
 
-    def __init__(self, client: "AgentClient", session_id: int, action_space: spaces.Space, eval: bool):
+    def __init__(self, client: AgentClient, session_id: int, action_space: spaces.Space):
         self.client = client
         self.id = session_id
         self.action_space = action_space
-        self.eval = eval
         self.last: Action | None = None
 
     def act(self, obs: np.ndarray):
@@ -130,7 +129,7 @@ class AgentClient:
         self._stub = pb_grpc.AgentStub(self._channel)
         self._health = health_pb2_grpc.HealthStub(self._channel)
 
-    def wait_ready(self, timeout: float = 30.0) -> "AgentClient":
+    def wait_ready(self, timeout: float = 30.0) -> AgentClient:
         grpc.channel_ready_future(self._channel).result(timeout=timeout)
         return self
 
@@ -142,7 +141,7 @@ class AgentClient:
             pb.OpenSessionRequest(spec=env_spec(observation_space, action_space), eval=eval),
             timeout=self.timeout,
         )
-        return Session(self, reply.session_id, action_space, eval)
+        return Session(self, reply.session_id, action_space)
 
     def act_many(self, batch: Sequence[tuple[Session, np.ndarray]]) -> list[Action]:
         """One call, one forward pass on the server, for many envs' observations."""
@@ -151,7 +150,7 @@ class AgentClient:
         )
         reply = self._stub.Act(request, timeout=self.timeout)
         out = []
-        for (session, _), a in zip(batch, reply.actions):
+        for (session, _), a in zip(batch, reply.actions, strict=True):
             if isinstance(session.action_space, spaces.Discrete):
                 env_action = int(a.discrete_action)
             else:
@@ -202,7 +201,7 @@ class AgentClient:
     def close(self) -> None:
         self._channel.close()
 
-    def __enter__(self) -> "AgentClient":
+    def __enter__(self) -> AgentClient:
         return self
 
     def __exit__(self, *exc) -> None:

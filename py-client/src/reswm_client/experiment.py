@@ -4,8 +4,9 @@
         --variants full,absolute --seeds 0,1,2 --preset cpu,dmc-proprio --steps 16000 --eval-every 2000
 
 Every run starts and stops its own server. Training env steps wait (client-side, at
-episode ends) while the trainer is behind its train ratio, so the ratio in the config is
-the ratio the run holds; the server itself never makes an Act wait for training.
+episode ends) while the server's limiter says the trainer is behind its train ratio
+(``Status.trainer_behind``), so the ratio in the config is the ratio the run holds; the
+server itself never makes an Act wait for training.
 
 A run folder, ``<root>/<name>/<env>/<variant>/seed<k>/``, holds run.json (what was asked),
 config.toml (the server's resolved config), metrics.jsonl (train episodes; per
@@ -22,19 +23,21 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing as mp
 import pathlib
 import shutil
-import subprocess
-import sys
 import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
 from reswm_client.client import AgentClient
+from reswm_client.driver import Driver, Episode, RandomAgent
 from reswm_client.metrics import control_metrics
-from reswm_client.runner import env_kwargs, make_env
+from reswm_client.runner import env_kwargs
 from reswm_client.server import LocalServer
+from reswm_envs import make_env
 
 VARIANTS = ("full", "absolute", "no-odl", "no-reg")
 
@@ -57,54 +60,42 @@ class RunSpec:
         return root / name / slug / self.variant / f"seed{self.seed}"
 
 
-def play(env, act, seed: int, after_step=None) -> float:
-    """One episode with ``act(obs) -> action``; ``after_step`` sees what each step returned."""
-    obs, _ = env.reset(seed=seed)
-    ret, done = 0.0, False
-    while not done:
-        obs, r, term, trunc, _ = env.step(act(obs))
-        if after_step is not None:
-            after_step(obs, r, term, trunc)
-        ret += r
-        done = term or trunc
-    return ret
-
-
 def random_returns(env, episodes: int, seed: int) -> list[float]:
     """Returns of the uniform random policy: the floor a learning curve must rise above."""
-    env.action_space.seed(seed)
-    return [play(env, lambda _: env.action_space.sample(), seed + 1000 + i) for i in range(episodes)]
+    driver = Driver(env, RandomAgent(env.action_space, seed))
+    returns = []
+    driver.on_episode(lambda ep: returns.append(ep.ret))
+    for i in range(episodes):
+        driver.reset(seed=seed + 1000 + i)
+        driver(episodes=1)
+    return returns
 
 
 def evaluate(client: AgentClient, env, episodes: int, seed: int) -> list[dict]:
     """Deterministic episodes in an eval session (nothing stored); one record each.
     Control metrics are computed on a_t in the policy's space (one-hot for discrete)."""
     agent = client.open_session(env.observation_space, env.action_space, eval=True)
-    records = []
-    for i in range(episodes):
-        policy_actions = []
+    driver = Driver(env, agent)
+    records, policy_actions = [], []
+    driver.on_step(lambda step: policy_actions.append(agent.last.action))
 
-        def act(obs):
-            action = agent.act(obs)
-            policy_actions.append(agent.last.action)
-            return action
-
-        ret = play(env, act, seed + i, agent.observe)
+    @driver.on_episode
+    def record(ep: Episode) -> None:
         a = np.array(policy_actions)
-        records.append({"return": ret, "length": len(a), **control_metrics(a), "actions": a})
+        records.append({"return": ep.ret, "length": ep.length, **control_metrics(a), "actions": a})
+        policy_actions.clear()
+
+    for i in range(episodes):
+        driver.reset(seed=seed + i)
+        driver(episodes=1)
     agent.close()
     return records
 
 
-def wait_for_trainer(client: AgentClient, slack: float = 0.9, timeout: float = 600.0) -> float:
-    """Blocks while the trainer is behind the configured ratio; returns seconds waited."""
+def wait_for_trainer(client: AgentClient, timeout: float = 600.0) -> float:
+    """Blocks while the server's limiter says the trainer is behind; returns seconds waited."""
     start = time.monotonic()
-    while time.monotonic() - start < timeout:
-        s = client.status()
-        held_target = s.target_train_ratio * (1 - s.prefill_steps / max(s.steps_ingested, 1))
-        behind = s.steps_ingested > s.prefill_steps and s.gradient_steps > 0 and s.train_ratio < slack * held_target
-        if not behind:
-            break
+    while time.monotonic() - start < timeout and client.status().trainer_behind:
         time.sleep(0.05)
     return time.monotonic() - start
 
@@ -136,49 +127,47 @@ def run_one(spec: RunSpec, folder: pathlib.Path, progress=print) -> dict:
         start = time.monotonic()
         waited = 0.0
         agent = client.open_session(env.observation_space, env.action_space)
-        obs, _ = env.reset(seed=spec.seed)
-        ret, steps, next_eval = 0.0, 0, 0
+        driver = Driver(env, agent)
+
+        @driver.on_episode
+        def train_episode(ep: Episode) -> None:
+            nonlocal waited
+            log({"type": "train", "agent_steps": driver.steps, "return": ep.ret,
+                 "wall_s": round(time.monotonic() - start, 1)})
+            waited += wait_for_trainer(client)
+
+        driver.reset(seed=spec.seed)
         while True:
-            if steps >= next_eval:
-                episodes = evaluate(client, eval_env, spec.eval_episodes, seed=10_000 + steps)
-                s = client.status()
-                elapsed = time.monotonic() - start
-                row = {
-                    "type": "eval",
-                    "agent_steps": steps,
-                    "env_steps": steps * repeat,
-                    "wall_s": round(elapsed, 1),
-                    "gradient_steps": s.gradient_steps,
-                    "model_version": s.model_version,
-                    "train_ratio": s.train_ratio,
-                    "waited_s": round(waited, 1),
-                    "losses": dict(s.losses),
-                    "episodes": [{k: v for k, v in e.items() if k != "actions"} for e in episodes],
-                    "trace": episodes[0]["actions"].tolist(),
-                }
-                for key in ("return", "length", "mean_abs_change", "smoothness", "energy"):
-                    row[f"{key}_mean"] = float(np.mean([e[key] for e in episodes]))
-                row["return_std"] = float(np.std([e["return"] for e in episodes]))
-                log(row)
-                evals.append(row)
-                rate = s.gradient_steps / elapsed if elapsed > 0 else 0.0
-                left = elapsed / steps * (spec.steps - steps) if steps else float("nan")
-                progress(f"{spec.variant:>8} seed {spec.seed} | step {steps:>7}/{spec.steps} | eval "
-                         f"{row['return_mean']:7.1f} ± {row['return_std']:5.1f} | {rate:5.2f} grad/s | "
-                         f"{elapsed / 60:5.1f} min, ~{left / 60:5.1f} min left")
-                next_eval += spec.eval_every
-                if steps >= spec.steps:
-                    break
-            action = agent.act(obs)
-            obs, r, term, trunc, _ = env.step(action)
-            agent.observe(obs, r, term, trunc)
-            ret += r
-            steps += 1
-            if term or trunc:
-                log({"type": "train", "agent_steps": steps, "return": ret, "wall_s": round(time.monotonic() - start, 1)})
-                ret = 0.0
-                obs, _ = env.reset()
-                waited += wait_for_trainer(client)
+            steps = driver.steps
+            episodes = evaluate(client, eval_env, spec.eval_episodes, seed=10_000 + steps)
+            s = client.status()
+            elapsed = time.monotonic() - start
+            row = {
+                "type": "eval",
+                "agent_steps": steps,
+                "env_steps": steps * repeat,
+                "wall_s": round(elapsed, 1),
+                "gradient_steps": s.gradient_steps,
+                "model_version": s.model_version,
+                "train_ratio": s.train_ratio,
+                "waited_s": round(waited, 1),
+                "losses": dict(s.losses),
+                "episodes": [{k: v for k, v in e.items() if k != "actions"} for e in episodes],
+                "trace": episodes[0]["actions"].tolist(),
+            }
+            for key in ("return", "length", "mean_abs_change", "smoothness", "energy"):
+                row[f"{key}_mean"] = float(np.mean([e[key] for e in episodes]))
+            row["return_std"] = float(np.std([e["return"] for e in episodes]))
+            log(row)
+            evals.append(row)
+            rate = s.gradient_steps / elapsed if elapsed > 0 else 0.0
+            left = elapsed / steps * (spec.steps - steps) if steps else float("nan")
+            progress(f"{spec.variant:>8} seed {spec.seed} | step {steps:>7}/{spec.steps} | eval "
+                     f"{row['return_mean']:7.1f} ± {row['return_std']:5.1f} | {rate:5.2f} grad/s | "
+                     f"{elapsed / 60:5.1f} min, ~{left / 60:5.1f} min left")
+            if steps >= spec.steps:
+                break
+            driver(steps=min(spec.eval_every, spec.steps - steps))
         agent.close()
         final = client.status()
         seconds = time.monotonic() - start
@@ -232,25 +221,23 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{len(specs)} runs, {len(specs) - len(todo)} already done, {len(todo)} to go", flush=True)
     if args.parallel <= 1:
         for spec in todo:
-            run_one(spec, spec.folder(root, args.name), progress=lambda line: print(line, flush=True))
+            run_one(spec, spec.folder(root, args.name), progress=_print)
         return 0
-    # Side by side: one child process per run, at most --parallel at a time.
-    pending, running, failed = list(todo), [], 0
-    while pending or running:
-        while pending and len(running) < args.parallel:
-            spec = pending.pop(0)
-            cmd = [sys.executable, "-m", "reswm_client.experiment", "--name", args.name, "--root", str(root),
-                   "--env", spec.env, "--variants", spec.variant, "--seeds", str(spec.seed),
-                   "--preset", spec.preset, "--steps", str(spec.steps), "--eval-every", str(spec.eval_every),
-                   "--eval-episodes", str(spec.eval_episodes), "--random-episodes", str(spec.random_episodes)]
-            cmd += [a for kv in args.env_arg for a in ("--env-arg", kv)]
-            cmd += [a for kv in args.set for a in ("--set", kv)]
-            running.append(subprocess.Popen(cmd))
-        time.sleep(1)
-        for proc in [r for r in running if r.poll() is not None]:
-            running.remove(proc)
-            failed += proc.returncode != 0
+    # Side by side: each run in a process of its own, at most --parallel at a time.
+    with ProcessPoolExecutor(args.parallel, mp_context=mp.get_context("spawn")) as pool:
+        futures = [pool.submit(run_one, spec, spec.folder(root, args.name), _print) for spec in todo]
+        failed = 0
+        for spec, future in zip(todo, futures, strict=True):
+            try:
+                future.result()
+            except Exception as err:  # one failed run does not stop the sweep
+                print(f"{spec.variant} seed {spec.seed} on {spec.env} failed: {err!r}", flush=True)
+                failed += 1
     return 1 if failed else 0
+
+
+def _print(line: str) -> None:
+    print(line, flush=True)
 
 
 if __name__ == "__main__":

@@ -9,15 +9,7 @@ import gymnasium as gym
 from tqdm import tqdm
 
 from reswm_client.client import AgentClient
-
-
-def make_env(env_id: str, **kwargs) -> gym.Env:
-    """``dmc/...`` and ``atari/...`` ids from reswm_envs, anything else from gymnasium."""
-    if env_id.split("/", 1)[0] in ("dmc", "atari"):
-        import reswm_envs
-
-        return reswm_envs.make(env_id, **kwargs)
-    return gym.make(env_id, **kwargs)
+from reswm_client.driver import Driver, Episode, Step
 
 
 def env_kwargs(pairs: list[str]) -> dict:
@@ -65,30 +57,30 @@ def run(
     eval: bool = False,
     progress: bool = True,
 ) -> Summary:
-    """Steps ``env`` for ``steps`` agent steps. An episode the budget cuts short is
-    left out of the returns (and the server drops it when the session closes)."""
+    """Steps ``env`` for ``steps`` agent steps. An episode the budget cuts short is left
+    out of the returns (the server stores it as truncated when the session closes)."""
     agent = client.open_session(env.observation_space, env.action_space, eval=eval)
     summary = Summary()
-    start = time.monotonic()
     bar = tqdm(total=steps, unit="step", disable=not progress, dynamic_ncols=True)
-    obs, _ = env.reset(seed=seed)
-    episode_return = 0.0
+    driver = Driver(env, agent)
+
+    @driver.on_step
+    def count(step: Step) -> None:
+        summary.env_steps += 1
+        bar.update(1)
+
+    @driver.on_episode
+    def report(ep: Episode) -> None:
+        summary.episodes += 1
+        summary.returns.append(ep.ret)
+        summary.policy_version = agent.last.policy_version
+        bar.set_postfix(ret=f"{ep.ret:.1f}", mean=f"{summary.mean_return:.1f}", eps=summary.episodes,
+                        v=summary.policy_version)
+
+    start = time.monotonic()
     try:
-        for _ in range(steps):
-            action = agent.act(obs)
-            obs, reward, terminated, truncated, _ = env.step(action)
-            agent.observe(obs, reward, terminated, truncated)
-            episode_return += reward
-            summary.env_steps += 1
-            bar.update(1)
-            if terminated or truncated:
-                summary.episodes += 1
-                summary.returns.append(episode_return)
-                summary.policy_version = agent.last.policy_version
-                bar.set_postfix(ret=f"{episode_return:.1f}", mean=f"{summary.mean_return:.1f}",
-                                eps=summary.episodes, v=summary.policy_version)
-                episode_return = 0.0
-                obs, _ = env.reset()
+        driver.reset(seed=seed)
+        driver(steps=steps)
     finally:
         bar.close()
         agent.close()

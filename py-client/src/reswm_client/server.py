@@ -37,7 +37,7 @@ class LocalServer:
         self.proc: subprocess.Popen | None = None
         self._drain: threading.Thread | None = None
 
-    def start(self, timeout: float = 60.0) -> "LocalServer":
+    def start(self, timeout: float = 60.0) -> LocalServer:
         self.proc = subprocess.Popen(
             self.cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, bufsize=1
         )
@@ -90,7 +90,7 @@ class LocalServer:
             time.sleep(0.05)
         return False
 
-    def __enter__(self) -> "LocalServer":
+    def __enter__(self) -> LocalServer:
         return self.start()
 
     def __exit__(self, *exc) -> None:
