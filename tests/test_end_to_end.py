@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 import reswm_envs
+from helpers import assert_residual_chain, run_episode, wait_for_gradient_steps
 from reswm_client import AgentClient
 from reswm_client._proto import agent_pb2 as pb
 
-from helpers import assert_residual_chain, run_episode, wait_for_gradient_steps
 
 def test_full_dmc_episode_from_pixels(client):
     env = reswm_envs.make("dmc/cartpole-swingup")  # default action repeat 2
@@ -89,9 +89,9 @@ def test_one_call_acts_for_many_sessions(client):
     sessions = [client.open_session(env.observation_space, env.action_space) for _ in range(4)]
     obs = [env.reset(seed=i)[0] for i in range(4)]
     for _ in range(5):
-        actions = client.act_many(list(zip(sessions, obs)))
+        actions = client.act_many(list(zip(sessions, obs, strict=True)))
         assert len(actions) == 4
-        client.observe_many([(s, o, 0.5, False, False) for s, o in zip(sessions, obs)])
+        client.observe_many([(s, o, 0.5, False, False) for s, o in zip(sessions, obs, strict=True)])
     for s in sessions:
         assert s.last is not None
     assert client.status().steps_ingested == 20

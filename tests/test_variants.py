@@ -1,12 +1,12 @@
 """Every variant of the paper, on every kind of env, through the real server."""
-import numpy as np
-import pytest
 import tomllib
 
-import reswm_envs
-from reswm_client import AgentClient
+import numpy as np
+import pytest
 
+import reswm_envs
 from helpers import TANH_ATOL, run_episode, wait_for_gradient_steps
+from reswm_client import AgentClient
 
 ENVS = {
     "continuous-pixels": ("dmc/cartpole-swingup", {}),
