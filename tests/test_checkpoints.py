@@ -8,12 +8,12 @@ import pytest
 
 import reswm_envs
 from helpers import run_episode, wait_for_gradient_steps
+from reswm_client import AgentClient
+from reswm_client._proto import agent_pb2 as pb
 
 # What every checkpoint folder holds: the learner's components, the trainer's, and what
 # the checkpoint is of.
 FILES = {"weights.ot", "optim_model.ot", "optim_actor.ot", "optim_critic.ot", "state.toml", "meta.toml", "config.toml"}
-from reswm_client import AgentClient
-from reswm_client._proto import agent_pb2 as pb
 
 
 def train_a_little(client, steps=200, min_gradient_steps=10):

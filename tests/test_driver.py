@@ -93,9 +93,8 @@ def test_random_agent_is_seeded():
     env = Countdown(4)
     runs = []
     for _ in range(2):
-        actions = []
         driver = Driver(env, RandomAgent(spaces.Discrete(5), seed=3))
-        driver.on_step(lambda s: actions.append(s.action))
+        runs.append([])
+        driver.on_step(lambda s: runs[-1].append(s.action))
         driver(steps=8)
-        runs.append(actions)
     assert runs[0] == runs[1] and len(set(runs[0])) > 1
