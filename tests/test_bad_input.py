@@ -47,6 +47,8 @@ CASES = [
      C.INVALID_ARGUMENT, ["reward must be finite", "NaN"]),
     ("infinite reward", lambda c, s: (s.act(FRAME), _observe(c, s.id, reward=float("inf"))),
      C.INVALID_ARGUMENT, ["reward must be finite", "inf"]),
+    ("huge finite reward", lambda c, s: (s.act(FRAME), _observe(c, s.id, reward=3e38)),
+     C.INVALID_ARGUMENT, ["reward must be within ±1e6 (act.max_abs_value)", "3e38"]),
     ("episode end without its final observation", lambda c, s: (s.act(FRAME), _observe(c, s.id, terminated=True)),
      C.INVALID_ARGUMENT, ["final_observation"]),
     ("unknown session", lambda c, s: _act(c, 987654321, _obs()), C.NOT_FOUND, ["987654321"]),
@@ -100,4 +102,11 @@ def test_non_finite_vector_observations_are_refused(client):
             agent.act(np.array([0.0, bad, 1.0], np.float32))
         assert err.value.code() == C.INVALID_ARGUMENT
         assert "finite" in err.value.details() and "index 1" in err.value.details()
-    agent.act(np.zeros(3, np.float32))  # the session is fine
+    # Finite but beyond act.max_abs_value: values that overflow the model's activations.
+    for bad, shown in ((1e20, "1e20"), (-3e38, "-3e38")):
+        with pytest.raises(grpc.RpcError) as err:
+            agent.act(np.array([0.0, bad, 1.0], np.float32))
+        assert err.value.code() == C.INVALID_ARGUMENT
+        assert "within ±1e6 (act.max_abs_value)" in err.value.details() and shown in err.value.details()
+    agent.act(np.array([1e5, -1e5, 0.0], np.float32))  # the session is fine, and large values pass
+    assert np.isfinite(agent.last.action).all()

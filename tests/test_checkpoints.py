@@ -1,5 +1,7 @@
 """Checkpoints over RPC and across restarts, against the real server."""
+import os
 import pathlib
+import shutil
 import time
 
 import grpc
@@ -122,9 +124,14 @@ def test_kill_9_during_training_resumes_from_the_last_checkpoint(server_factory,
     assert counters["gradient_steps"] >= 10 and counters["gradient_steps"] % 5 == 0
     # `latest` only ever names a complete folder; temporaries are never picked.
     assert FILES <= {p.name for p in (ckpt / name).iterdir()}
+    # What a kill -9 during a save would leave: a start removes it.
+    leftover = ckpt / ".tmp-ckpt-000000099-4242-0"
+    leftover.mkdir()
+    (leftover / "weights.ot").write_bytes(b"half")
     traces = []
     for _ in range(2):
         again = server_factory(args=args)  # replay is empty after a restart: no training
+        assert not leftover.exists()
         with AgentClient(again.address) as c:
             s = c.status()
             assert s.gradient_steps == counters["gradient_steps"]
@@ -170,3 +177,33 @@ def test_a_failing_trainer_leaves_the_last_good_checkpoint(server_factory, tmp_p
     again = server_factory(args=["--checkpoint-dir", str(ckpt)])
     with AgentClient(again.address) as c:
         assert c.status().gradient_steps == counters["gradient_steps"]
+
+
+def test_a_checkpoint_that_would_block_is_refused_at_once_and_training_goes_on(server_factory, tmp_path):
+    ckpt = tmp_path / "ckpt"
+    server = server_factory(args=["--checkpoint-dir", str(ckpt)])
+    with AgentClient(server.address) as c:
+        train_a_little(c)
+        good = pathlib.Path(c.save_checkpoint().path)
+        # A copy whose weights file is a FIFO: reading it would block forever.
+        bad = tmp_path / "fifo-ckpt"
+        shutil.copytree(good, bad)
+        (bad / "weights.ot").unlink()
+        os.mkfifo(bad / "weights.ot")
+        start = time.monotonic()
+        with pytest.raises(grpc.RpcError) as err:
+            c.load_checkpoint(str(bad))
+        assert time.monotonic() - start < 5
+        assert err.value.code() == grpc.StatusCode.FAILED_PRECONDITION
+        assert "not a regular file" in err.value.details()
+        # A damaged weights file: the error is libtorch's first line, not its C++ stack.
+        (bad / "weights.ot").unlink()
+        (bad / "weights.ot").write_bytes(b"not a tensor file")
+        with pytest.raises(grpc.RpcError) as err:
+            c.load_checkpoint(str(bad))
+        assert "weights.ot" in err.value.details() and "Exception raised from" not in err.value.details()
+        assert len(err.value.details().splitlines()) <= 3, err.value.details()
+        # The trainer was never blocked: it saves, and health and status say all is well.
+        assert c.save_checkpoint().gradient_steps >= 10
+        st = c.status()
+        assert st.trainer_state == pb.TRAINING and st.trainer_stalled == "" and c.health() == "SERVING"

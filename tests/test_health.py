@@ -36,6 +36,9 @@ def test_a_failed_trainer_turns_health_to_not_serving(server_factory):
         status = c.status()
         assert status.trainer_state == pb.FAILED
         assert "not finite" in status.trainer_message, status.trainer_message
+        # One bad step is skipped; only a run of train.max_skipped_steps (10) of them fails it.
+        assert "10 gradient steps in a row were not finite" in status.trainer_message
+        assert status.skipped_steps == 10
         deadline = time.monotonic() + 5  # health polls the trainer's state every 250 ms
         while c.health() != "NOT_SERVING" and time.monotonic() < deadline:
             time.sleep(0.05)

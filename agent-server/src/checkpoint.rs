@@ -16,6 +16,8 @@
 //! newest three are kept.
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::Duration;
 
 use anyhow::{bail, Context, Result};
 use serde::{de::DeserializeOwned, Deserialize, Serialize};
@@ -64,35 +66,68 @@ pub struct Meta {
     pub gradient_steps: u64,
 }
 
-/// Writes `parts` into `dir/ckpt-<gradient steps>` and points `dir/latest` at it.
-pub fn save(dir: &Path, meta: &Meta, cfg: &Config, parts: &[(&str, &dyn Component)]) -> Result<PathBuf> {
+/// Writes `parts` into `dir/ckpt-<gradient steps>` and points `dir/latest` at it, in
+/// a thread of its own so that a directory that blocks (a hung mount) costs the caller
+/// at most `timeout`. What the parts hold is copied first, so the caller may go on
+/// changing them.
+pub fn save(
+    dir: &Path,
+    meta: &Meta,
+    cfg: &Config,
+    parts: &[(&str, &dyn Component)],
+    timeout: Duration,
+) -> Result<PathBuf> {
     let mut states = Vec::with_capacity(parts.len());
     for (name, part) in parts {
         let mut state = State::default();
         part.save(&mut state).with_context(|| format!("saving {name}"))?;
-        states.push((*name, state));
+        let copied = tch::no_grad(|| state.tensors.iter().map(|(k, t)| (k.clone(), t.detach().copy())).collect());
+        states.push((name.to_string(), State { tensors: copied, values: state.values }));
     }
+    let (dir, meta, config) = (dir.to_path_buf(), meta.clone(), cfg.to_toml());
+    let shown = dir.display().to_string();
+    within(timeout, &format!("writing a checkpoint into {shown}"), move || write(&dir, &meta, &config, states))
+}
+
+/// Runs `f` in a thread of its own and waits at most `timeout` for it. On time out `f`
+/// is left running: a thread blocked in the kernel cannot be stopped, only not waited on.
+pub fn within<T: Send + 'static>(
+    timeout: Duration,
+    what: &str,
+    f: impl FnOnce() -> Result<T> + Send + 'static,
+) -> Result<T> {
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::Builder::new().name("checkpoint-io".into()).spawn(move || {
+        let _ = tx.send(f());
+    })?;
+    match rx.recv_timeout(timeout) {
+        Ok(result) => result,
+        Err(_) => bail!("{what} took more than {} s; gave up on it (is the filesystem hung?)", timeout.as_secs()),
+    }
+}
+
+fn write(dir: &Path, meta: &Meta, config: &str, states: Vec<(String, State)>) -> Result<PathBuf> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let name = format!("ckpt-{:09}", meta.gradient_steps);
-    let tmp = dir.join(format!(".tmp-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&tmp);
+    static SAVES: AtomicU64 = AtomicU64::new(0);
+    let tmp = dir.join(format!("{TMP}{name}-{}-{}", std::process::id(), SAVES.fetch_add(1, Ordering::Relaxed)));
     std::fs::create_dir_all(&tmp)?;
     let mut values = toml::Table::new();
     for (part, state) in states {
         if !state.tensors.is_empty() {
             let named: Vec<(&str, &Tensor)> = state.tensors.iter().map(|(k, t)| (k.as_str(), t)).collect();
-            Tensor::save_multi(&named, tmp.join(format!("{part}.ot"))).with_context(|| format!("saving {part}"))?;
+            Tensor::save_multi(&named, tmp.join(format!("{part}.ot"))).map_err(|e| torch_error(&part, e))?;
         }
-        values.insert(part.into(), toml::Value::Table(state.values));
+        values.insert(part, toml::Value::Table(state.values));
     }
     std::fs::write(tmp.join("state.toml"), toml::to_string(&values)?)?;
     std::fs::write(tmp.join("meta.toml"), toml::to_string(meta)?)?;
-    std::fs::write(tmp.join("config.toml"), cfg.to_toml())?;
+    std::fs::write(tmp.join("config.toml"), config)?;
     sync_dir(&tmp)?;
     let final_dir = dir.join(&name);
     let _ = std::fs::remove_dir_all(&final_dir);
     std::fs::rename(&tmp, &final_dir).context("renaming the checkpoint into place")?;
-    let latest_tmp = dir.join(".latest.tmp");
+    let latest_tmp = dir.join(LATEST_TMP);
     std::fs::write(&latest_tmp, format!("{name}\n"))?;
     std::fs::File::open(&latest_tmp)?.sync_all()?;
     std::fs::rename(&latest_tmp, dir.join("latest"))?;
@@ -101,13 +136,53 @@ pub fn save(dir: &Path, meta: &Meta, cfg: &Config, parts: &[(&str, &dyn Componen
     Ok(final_dir)
 }
 
-/// The checkpoint `dir/latest` names, or `None` where there is none.
-pub fn latest(dir: &Path) -> Result<Option<PathBuf>> {
-    match std::fs::read_to_string(dir.join("latest")) {
-        Ok(name) => Ok(Some(dir.join(name.trim()))),
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
-        Err(e) => Err(e).with_context(|| format!("reading {}/latest", dir.display())),
+/// Where a save writes before its rename; a `kill -9` mid-save leaves one behind.
+const TMP: &str = ".tmp-";
+const LATEST_TMP: &str = ".latest.tmp";
+
+/// Removes what interrupted saves left in `dir` (`latest` never names it). Returns how
+/// many it removed.
+pub fn clean(dir: &Path) -> usize {
+    let Ok(entries) = std::fs::read_dir(dir) else { return 0 };
+    let mut removed = 0;
+    for entry in entries.flatten() {
+        let name = entry.file_name().to_string_lossy().to_string();
+        if name.starts_with(TMP) || name == LATEST_TMP {
+            let path = entry.path();
+            let gone = if path.is_dir() { std::fs::remove_dir_all(&path) } else { std::fs::remove_file(&path) };
+            removed += gone.is_ok() as usize;
+        }
     }
+    removed
+}
+
+/// The checkpoint `dir/latest` names, or `None` where there is none. It must name a
+/// checkpoint folder of `dir` itself (`ckpt-<digits>`), never a path elsewhere.
+pub fn latest(dir: &Path) -> Result<Option<PathBuf>> {
+    let file = dir.join("latest");
+    match std::fs::metadata(&file) {
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+        Err(e) => return Err(e).with_context(|| format!("reading {}", file.display())),
+        Ok(m) if !m.is_file() => bail!("{} is not a regular file", file.display()),
+        Ok(_) => {}
+    }
+    let text = std::fs::read_to_string(&file).with_context(|| format!("reading {}", file.display()))?;
+    let name = text.trim();
+    let digits = name.strip_prefix("ckpt-").unwrap_or_default();
+    if digits.is_empty() || !digits.bytes().all(|b| b.is_ascii_digit()) {
+        bail!("{} names {name:?}, not a checkpoint folder of its own (ckpt-<step>)", file.display());
+    }
+    Ok(Some(dir.join(name)))
+}
+
+/// The checkpoint `path` names: a checkpoint folder, or a checkpoint directory standing
+/// for its latest; `None` if it is neither.
+pub fn find(path: &Path) -> Option<PathBuf> {
+    let path = match latest(path) {
+        Ok(Some(newest)) => newest,
+        _ => path.to_path_buf(),
+    };
+    path.join("meta.toml").is_file().then_some(path)
 }
 
 /// A checkpoint folder, opened: what it is of, ready to load into components.
@@ -120,7 +195,8 @@ pub struct Saved {
 impl Saved {
     pub fn open(path: &Path) -> Result<Saved> {
         let read = |file: &str| {
-            std::fs::read_to_string(path.join(file)).with_context(|| format!("reading {}/{file}", path.display()))
+            let file = path.join(file);
+            std::fs::read_to_string(regular(&file)?).with_context(|| format!("reading {}", file.display()))
         };
         let config = toml::from_str(&read("config.toml")?).context("parsing the checkpoint's config")?;
         let meta = toml::from_str(&read("meta.toml")?).context("parsing the checkpoint's meta.toml")?;
@@ -137,7 +213,7 @@ impl Saved {
 
     /// Loads every one of `parts`; each must be in the checkpoint.
     pub fn load(&self, parts: &mut [(&str, &mut dyn Component)], device: Device) -> Result<()> {
-        let text = std::fs::read_to_string(self.path.join("state.toml")).context("reading state.toml")?;
+        let text = std::fs::read_to_string(regular(&self.path.join("state.toml"))?).context("reading state.toml")?;
         let mut values: toml::Table = toml::from_str(&text).context("parsing state.toml")?;
         for (name, part) in parts.iter_mut() {
             let Some(toml::Value::Table(values)) = values.remove(*name) else {
@@ -145,7 +221,8 @@ impl Saved {
             };
             let file = self.path.join(format!("{name}.ot"));
             let tensors = if file.exists() {
-                Tensor::load_multi_with_device(&file, device).with_context(|| format!("loading {name}.ot"))?
+                Tensor::load_multi_with_device(regular(&file)?, device)
+                    .map_err(|e| torch_error(&format!("{name}.ot"), e))?
             } else {
                 vec![]
             };
@@ -154,6 +231,22 @@ impl Saved {
         }
         Ok(())
     }
+}
+
+/// `path` if it is a regular file. Anything else (a FIFO, a device) could block a reader
+/// forever, so it is refused before it is opened.
+fn regular(path: &Path) -> Result<&Path> {
+    let meta = std::fs::metadata(path).with_context(|| format!("reading {}", path.display()))?;
+    if !meta.is_file() {
+        bail!("{} is not a regular file", path.display());
+    }
+    Ok(path)
+}
+
+/// libtorch's errors end in a C++ stack trace: a client gets the first line.
+fn torch_error(what: &str, e: tch::TchError) -> anyhow::Error {
+    let text = e.to_string();
+    anyhow::anyhow!("{what}: {}", text.lines().next().unwrap_or_default())
 }
 
 /// A model's weights. A blown-up model is refused, so it never replaces the last good
@@ -262,9 +355,11 @@ mod tests {
         let mut last = PathBuf::new();
         for step in 1..=5 {
             let (a, b) = (Toy { w: vec![step as f32, 2.0], n: step }, Toy { w: vec![], n: 100 + step });
-            last = save(&dir, &meta(step), &cfg, &[("a", &a), ("b", &b)]).unwrap();
+            last = save(&dir, &meta(step), &cfg, &[("a", &a), ("b", &b)], Duration::from_secs(30)).unwrap();
         }
         assert_eq!(latest(&dir).unwrap(), Some(last.clone()));
+        assert_eq!((find(&dir), find(&last)), (Some(last.clone()), Some(last.clone())));
+        assert_eq!(find(&dir.join("nothing")), None);
         let kept: Vec<String> = std::fs::read_dir(&dir)
             .unwrap()
             .filter_map(|e| e.ok()?.file_name().into_string().ok())
@@ -283,6 +378,53 @@ mod tests {
         let mut c = Toy { w: vec![], n: 0 };
         let err = saved.load(&mut [("c", &mut c)], Device::Cpu).unwrap_err();
         assert!(format!("{err:#}").contains("no c"), "{err:#}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn what_a_save_leaves_behind_is_cleaned_and_latest_stays_inside_its_folder() {
+        let dir = std::env::temp_dir().join(format!("reswm-checkpoint-clean-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let cfg = Config::preset("tiny").unwrap();
+        let toy = Toy { w: vec![1.0], n: 1 };
+        let kept = save(&dir, &meta(7), &cfg, &[("a", &toy)], Duration::from_secs(30)).unwrap();
+        std::fs::create_dir_all(dir.join(".tmp-ckpt-000000009-123-0")).unwrap();
+        std::fs::write(dir.join(".latest.tmp"), "ckpt-000000009").unwrap();
+        assert_eq!(clean(&dir), 2);
+        assert_eq!(clean(&dir), 0);
+        assert_eq!(latest(&dir).unwrap(), Some(kept.clone()));
+        assert!(Saved::open(&kept).is_ok());
+        for bad in ["../elsewhere", "/etc", "ckpt-", "ckpt-12/../../x"] {
+            std::fs::write(dir.join("latest"), bad).unwrap();
+            let err = latest(&dir).unwrap_err();
+            assert!(format!("{err:#}").contains("not a checkpoint folder of its own"), "{bad}: {err:#}");
+        }
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_fifo_is_refused_before_it_is_opened() {
+        let dir = std::env::temp_dir().join(format!("reswm-checkpoint-fifo-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let cfg = Config::preset("tiny").unwrap();
+        let toy = Toy { w: vec![1.0], n: 1 };
+        let path = save(&dir, &meta(1), &cfg, &[("a", &toy)], Duration::from_secs(30)).unwrap();
+        std::fs::remove_file(path.join("a.ot")).unwrap();
+        let fifo = std::ffi::CString::new(path.join("a.ot").to_str().unwrap()).unwrap();
+        // SAFETY: mkfifo only creates a file from a valid C string.
+        assert_eq!(unsafe { libc::mkfifo(fifo.as_ptr(), 0o600) }, 0);
+        let start = std::time::Instant::now();
+        let mut back = Toy { w: vec![], n: 0 };
+        let err = Saved::open(&path).unwrap().load(&mut [("a", &mut back)], Device::Cpu).unwrap_err();
+        assert!(format!("{err:#}").contains("not a regular file"), "{err:#}");
+        assert!(start.elapsed() < Duration::from_secs(5));
+        // And a write that blocks is given up on in time.
+        let err = within(Duration::from_millis(100), "waiting", || -> Result<()> {
+            std::thread::sleep(Duration::from_secs(2));
+            Ok(())
+        })
+        .unwrap_err();
+        assert!(format!("{err:#}").contains("waiting took more than 0 s"), "{err:#}");
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -157,6 +157,16 @@ pub struct TrainConfig {
     pub residual_kl_weight: f64,
     pub energy_weight: f64,
     pub checkpoint_every: u64,
+    /// Gradient steps in a row with a non-finite loss before the trainer fails.
+    #[serde(default = "defaults::max_skipped_steps")]
+    pub max_skipped_steps: u64,
+    /// Longest a checkpoint may take to write or to read before it is given up on.
+    #[serde(default = "defaults::io_timeout_s")]
+    pub io_timeout_s: u64,
+    /// A trainer thread that has not come round its loop for this long is stalled:
+    /// health turns NOT_SERVING, and a stop waits for it no longer than this.
+    #[serde(default = "defaults::stall_s")]
+    pub stall_s: u64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -177,6 +187,31 @@ pub struct ActConfig {
     /// it sleeps (absent from older configs: 0, sleep at once).
     #[serde(default)]
     pub poll_us: u64,
+    /// Largest magnitude accepted in float observations and rewards.
+    #[serde(default = "defaults::max_abs_value")]
+    pub max_abs_value: f64,
+    /// Open sessions at most.
+    #[serde(default = "defaults::max_sessions")]
+    pub max_sessions: usize,
+}
+
+/// Values of keys that configs written before them lack.
+mod defaults {
+    pub fn max_abs_value() -> f64 {
+        1e6
+    }
+    pub fn max_sessions() -> usize {
+        256
+    }
+    pub fn max_skipped_steps() -> u64 {
+        10
+    }
+    pub fn io_timeout_s() -> u64 {
+        120
+    }
+    pub fn stall_s() -> u64 {
+        300
+    }
 }
 
 impl Config {
@@ -273,6 +308,13 @@ impl Config {
         }
         if self.replay.max_episode_steps < 1 {
             bail!("replay.max_episode_steps must be >= 1, got {}", self.replay.max_episode_steps);
+        }
+        let limit = self.act.max_abs_value;
+        if limit.is_nan() || limit <= 0.0 || limit > f32::MAX as f64 {
+            bail!("act.max_abs_value must be in (0, {:e}], got {}", f32::MAX, self.act.max_abs_value);
+        }
+        if self.act.max_sessions < 1 || t.max_skipped_steps < 1 || t.io_timeout_s < 1 || t.stall_s < 1 {
+            bail!("act.max_sessions, train.max_skipped_steps, train.io_timeout_s and train.stall_s must be >= 1");
         }
         if self.act.max_batch < 1 {
             bail!("act.max_batch must be >= 1, got {}", self.act.max_batch);

@@ -72,6 +72,15 @@ impl Server {
         let cfg = &options.cfg;
         let stats = Arc::new(Stats::default());
         let publication = Arc::new(Publication::default());
+        if let Some(dir) = &options.checkpoint_dir {
+            let removed = checkpoint::clean(dir);
+            if removed > 0 {
+                tracing::info!(
+                    "removed {removed} temporary checkpoint folders that interrupted saves left in {}",
+                    dir.display()
+                );
+            }
+        }
         let latest = options.checkpoint_dir.as_deref().map(checkpoint::latest).transpose()?.flatten();
         let resumed = match latest {
             Some(path) => {
@@ -96,7 +105,7 @@ impl Server {
         );
         let store = Store { replay: replay.clone(), stats: stats.clone() };
         let (engine, acting) = Engine::<A>::spawn(cfg.clone(), store, publication, handle.clone(), acting_start);
-        let service = AgentService::new(engine, handle, stats.clone(), cfg.clone(), A::NAME);
+        let service = AgentService::new(engine, handle, stats.clone(), cfg.clone(), A::NAME, options.token.is_some());
         Ok(Server { service, options, stats, replay, trainer, acting })
     }
 
@@ -106,7 +115,8 @@ impl Server {
     pub async fn serve(self, listener: TcpListener, shutdown: impl Future<Output = ()>) -> Result<()> {
         let Server { service, options, stats, trainer, acting, .. } = self;
         let (health, health_service) = tonic_health::server::health_reporter();
-        let reporting = tokio::spawn(report_health(health, stats));
+        let stall = Duration::from_secs(options.cfg.train.stall_s);
+        let reporting = tokio::spawn(report_health(health, stats, stall));
         tracing::info!("listening on {}", listener.local_addr()?);
         let served = tonic::transport::Server::builder()
             // Health stays open to probes without the token; it tells only SERVING or not.
@@ -120,7 +130,16 @@ impl Server {
         reporting.abort();
         tracing::info!("shutting down: joining the trainer");
         // The service, and with it the engine's last handle, is gone once serving ends.
-        trainer.join();
+        let limit = Duration::from_secs(options.cfg.train.stall_s);
+        if !trainer.join(limit) {
+            // Exiting ends the blocked thread; its final checkpoint is not written.
+            tracing::error!(
+                "the trainer did not stop within {} s (train.stall_s): exiting without its final checkpoint",
+                limit.as_secs()
+            );
+            served.context("serving")?;
+            return Ok(());
+        }
         let acting = acting.join();
         served.context("serving")?;
         if acting.is_err() {
@@ -132,17 +151,19 @@ impl Server {
 }
 
 /// Standard gRPC health (grpc.health.v1): SERVING for "" and "reswm.v1.Agent" while the
-/// trainer is alive, NOT_SERVING once it has failed (acting still answers, but a run
-/// whose training stopped should not look healthy to a probe).
-async fn report_health(health: tonic_health::server::HealthReporter, stats: Arc<Stats>) {
+/// trainer is alive, NOT_SERVING once it has failed or while it is stalled (acting still
+/// answers, but a run whose training stopped should not look healthy to a probe).
+async fn report_health(health: tonic_health::server::HealthReporter, stats: Arc<Stats>, stall: Duration) {
     use tonic_health::ServingStatus;
     let mut last = None;
     let mut tick = tokio::time::interval(Duration::from_millis(250));
     loop {
         tick.tick().await;
-        let status = match stats.trainer().state {
-            TrainerState::Failed => ServingStatus::NotServing,
-            _ => ServingStatus::Serving,
+        let failed = stats.trainer().state == TrainerState::Failed;
+        let status = if failed || stats.trainer_stalled(stall).is_some() {
+            ServingStatus::NotServing
+        } else {
+            ServingStatus::Serving
         };
         if last != Some(status) {
             health.set_service_status("", status).await;

@@ -21,6 +21,8 @@ pub struct AgentService {
     cfg: Config,
     limiter: Limiter,
     agent: &'static str,
+    /// Every call carries the server's token (the interceptor checked it).
+    token_configured: bool,
 }
 
 impl AgentService {
@@ -30,9 +32,10 @@ impl AgentService {
         stats: Arc<Stats>,
         cfg: Config,
         agent: &'static str,
+        token_configured: bool,
     ) -> Self {
         let limiter = Limiter::new(&cfg.train);
-        AgentService { engine, trainer, stats, cfg, limiter, agent }
+        AgentService { engine, trainer, stats, cfg, limiter, agent, token_configured }
     }
 }
 
@@ -64,11 +67,12 @@ impl Agent for AgentService {
         &self,
         request: Request<pb::OpenSessionRequest>,
     ) -> Result<Response<pb::OpenSessionReply>, Status> {
+        let peer = request.remote_addr();
         let req = request.into_inner();
         let spec = req.spec.as_ref().ok_or_else(|| Error::invalid("spec is missing"))?;
         let spec = EnvSpec::try_from(spec)?;
         let eval = req.eval;
-        let (session_id, spec) = self.engine.call(|reply| Command::Open { spec, eval, reply }).await?;
+        let (session_id, spec) = self.engine.call(|reply| Command::Open { spec, eval, peer, reply }).await?;
         tracing::debug!(session_id, eval, "session opened");
         Ok(Response::new(pb::OpenSessionReply { session_id, server_spec: Some((&spec).into()) }))
     }
@@ -77,8 +81,9 @@ impl Agent for AgentService {
         &self,
         request: Request<pb::CloseSessionRequest>,
     ) -> Result<Response<pb::CloseSessionReply>, Status> {
+        let (peer, trusted) = (request.remote_addr(), self.token_configured);
         let session = request.into_inner().session_id;
-        self.engine.call(|reply| Command::Close { session, reply }).await?;
+        self.engine.call(|reply| Command::Close { session, peer, trusted, reply }).await?;
         Ok(Response::new(pb::CloseSessionReply {}))
     }
 
@@ -155,6 +160,10 @@ impl Agent for AgentService {
             act_items: Stats::get(&s.act_items),
             sessions_reclaimed: Stats::get(&s.sessions_reclaimed),
             agent: self.agent.to_string(),
+            skipped_steps: Stats::get(&s.skipped_steps),
+            trainer_stalled: s
+                .trainer_stalled(std::time::Duration::from_secs(self.cfg.train.stall_s))
+                .unwrap_or_default(),
             gradient_steps_due: self.limiter.due(ingested),
             trainer_behind: self.limiter.trainer_behind(ingested, gradient_steps),
         }))
@@ -177,14 +186,9 @@ impl Agent for AgentService {
         if path.as_os_str().is_empty() {
             return Err(Error::invalid("path is empty").into());
         }
-        // A --checkpoint-dir stands for its latest checkpoint.
-        let path = match checkpoint::latest(&path) {
-            Ok(Some(latest)) => latest,
-            _ => path,
-        };
-        if !path.join("meta.toml").is_file() {
+        let Some(path) = checkpoint::find(&path) else {
             return Err(Status::not_found(format!("{} is not a checkpoint folder", path.display())));
-        }
+        };
         self.trainer_alive()?;
         let model_version = self.trainer.call(|reply| TrainerRequest::Load { path, reply }).await?;
         Ok(Response::new(pb::LoadCheckpointReply { model_version }))

@@ -57,8 +57,10 @@ pub struct RawObs {
 }
 
 impl ObsSpec {
-    /// Checks an observation's shape, dtype, length and values.
-    pub fn check(&self, obs: &RawObs) -> Result<(), Error> {
+    /// Checks an observation's shape, dtype, length and values: float values must be
+    /// finite and at most `max_abs` in magnitude (`act.max_abs_value`), so that no
+    /// frame can make the model's activations overflow.
+    pub fn check(&self, obs: &RawObs, max_abs: f32) -> Result<(), Error> {
         let want = self.shape();
         if obs.shape != want {
             return Err(Error::invalid(format!("observation shape must be {want:?}, got {:?}", obs.shape)));
@@ -89,6 +91,12 @@ impl ObsSpec {
                 if let Some(i) = obs.float.iter().position(|x| !x.is_finite()) {
                     return Err(Error::invalid(format!(
                         "observation values must be finite, got {} at index {i}",
+                        obs.float[i]
+                    )));
+                }
+                if let Some(i) = obs.float.iter().position(|x| x.abs() > max_abs) {
+                    return Err(Error::invalid(format!(
+                        "observation values must be within ±{max_abs:e} (act.max_abs_value), got {:e} at index {i}",
                         obs.float[i]
                     )));
                 }
@@ -261,8 +269,9 @@ mod tests {
         let pixels = ObsSpec::Pixels { height: 16, width: 16, channels: 1 };
         let vector = ObsSpec::Vector { dim: 2 };
         let raw = |shape: Vec<u32>, uint8: Vec<u8>, float: Vec<f32>| RawObs { shape, uint8, float };
-        assert!(pixels.check(&raw(vec![16, 16, 1], vec![0; 256], vec![])).is_ok());
-        assert!(vector.check(&raw(vec![2], vec![], vec![0.5, -1.0])).is_ok());
+        let limit = 1e6;
+        assert!(pixels.check(&raw(vec![16, 16, 1], vec![0; 256], vec![]), limit).is_ok());
+        assert!(vector.check(&raw(vec![2], vec![], vec![0.5, -1e6]), limit).is_ok());
         for (spec, obs, says) in [
             (&pixels, raw(vec![16, 16, 3], vec![0; 768], vec![]), "shape must be [16, 16, 1]"),
             (&pixels, raw(vec![16, 16, 1], vec![], vec![0.0; 256]), "must be uint8"),
@@ -270,8 +279,10 @@ mod tests {
             (&vector, raw(vec![2], vec![1, 2], vec![]), "must be float32"),
             (&vector, raw(vec![2], vec![], vec![0.0]), "must have 2 floats"),
             (&vector, raw(vec![2], vec![], vec![0.0, f32::NAN]), "finite, got NaN at index 1"),
+            (&vector, raw(vec![2], vec![], vec![1e20, 0.0]), "within ±1e6 (act.max_abs_value), got 1e20 at index 0"),
+            (&vector, raw(vec![2], vec![], vec![0.0, -3e38]), "got -3e38 at index 1"),
         ] {
-            let err = spec.check(&obs).unwrap_err();
+            let err = spec.check(&obs, limit).unwrap_err();
             assert!(matches!(&err, Error::InvalidArgument(m) if m.contains(says)), "{err} lacks {says:?}");
         }
     }

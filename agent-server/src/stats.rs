@@ -12,6 +12,8 @@ use crate::spec::EnvSpec;
 pub struct Stats {
     pub steps_ingested: AtomicU64,
     pub gradient_steps: AtomicU64,
+    /// Gradient steps skipped because a loss or gradient was not finite.
+    pub skipped_steps: AtomicU64,
     pub replayed_steps: AtomicU64,
     /// Version of the weights the acting path uses now.
     pub model_version: AtomicU64,
@@ -24,6 +26,8 @@ pub struct Stats {
     /// Sessions closed because no call named them for `act.session_idle_s`.
     pub sessions_reclaimed: AtomicU64,
     pub trainer: Mutex<TrainerStatus>,
+    /// When the trainer thread last came round its loop (ms since the Unix epoch; 0: not yet).
+    pub trainer_alive_ms: AtomicU64,
     pub spec: Mutex<Option<EnvSpec>>,
 }
 
@@ -59,6 +63,28 @@ impl Stats {
         self.trainer.lock().expect("stats lock").clone()
     }
 
+    /// The trainer thread is going round its loop now.
+    pub fn trainer_alive(&self) {
+        self.trainer_alive_ms.store(now_ms(), Ordering::Relaxed);
+    }
+
+    /// Why the trainer counts as stalled: a live trainer thread that has not come round
+    /// its loop for longer than `limit` (`train.stall_s`) is blocked somewhere.
+    pub fn trainer_stalled(&self, limit: std::time::Duration) -> Option<String> {
+        if matches!(self.trainer().state, TrainerState::Failed | TrainerState::Stopped) {
+            return None;
+        }
+        let last = self.trainer_alive_ms.load(Ordering::Relaxed);
+        let idle_ms = now_ms().saturating_sub(last);
+        (last > 0 && idle_ms > limit.as_millis() as u64).then(|| {
+            format!(
+                "the trainer has not come round its loop for {} s (train.stall_s = {}): it is blocked",
+                idle_ms / 1000,
+                limit.as_secs()
+            )
+        })
+    }
+
     /// The counters a checkpoint keeps; `model_version` is the newest published one.
     pub fn counters(&self, model_version: u64) -> Counters {
         Counters {
@@ -88,6 +114,14 @@ impl Stats {
     }
 }
 
+fn now_ms() -> u64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_millis() as u64)
+}
+
+/// Far more env steps, gradient steps or versions than any run reaches, yet far from
+/// overflowing anything they are added to.
+const MAX_COUNT: i64 = 1 << 58;
+
 /// Where a run stands: what a resumed run continues from.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Counters {
@@ -105,8 +139,15 @@ impl Component for Counters {
         Ok(())
     }
 
+    /// Counts no run reaches (a hand-edited file) are refused.
     fn load(&mut self, state: &State) -> anyhow::Result<()> {
-        let get = |key: &str| -> anyhow::Result<u64> { Ok(u64::try_from(state.get::<i64>(key)?)?) };
+        let get = |key: &str| -> anyhow::Result<u64> {
+            let v = state.get::<i64>(key)?;
+            if !(0..=MAX_COUNT).contains(&v) {
+                anyhow::bail!("counters.{key} is {v}: not a count a run reaches (0 to {MAX_COUNT:e})");
+            }
+            Ok(v as u64)
+        };
         *self = Counters {
             gradient_steps: get("gradient_steps")?,
             model_version: get("model_version")?,
@@ -125,5 +166,39 @@ impl Counters {
             ("steps_ingested", self.steps_ingested),
             ("replayed_steps", self.replayed_steps),
         ]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::time::Duration;
+
+    #[test]
+    fn a_trainer_that_stops_coming_round_its_loop_is_stalled() {
+        let stats = Stats::default();
+        assert_eq!(stats.trainer_stalled(Duration::from_secs(5)), None, "not started yet");
+        stats.trainer_alive();
+        assert_eq!(stats.trainer_stalled(Duration::from_secs(5)), None);
+        stats.trainer_alive_ms.store(now_ms() - 12_000, Ordering::Relaxed);
+        let why = stats.trainer_stalled(Duration::from_secs(5)).expect("stalled");
+        assert!(why.contains("for 12 s (train.stall_s = 5)"), "{why}");
+        // A trainer that failed or stopped is not waited for.
+        stats.set_trainer(TrainerState::Failed, "boom");
+        assert_eq!(stats.trainer_stalled(Duration::from_secs(5)), None);
+    }
+
+    #[test]
+    fn hand_edited_counters_are_refused() {
+        let mut state = State::default();
+        Counters { gradient_steps: 3, model_version: 1, steps_ingested: 10, replayed_steps: 96 }.save(&mut state).unwrap();
+        let mut back = Counters::default();
+        back.load(&state).unwrap();
+        assert_eq!(back.gradient_steps, 3);
+        state.put("gradient_steps", i64::MAX).unwrap();
+        let err = back.load(&state).unwrap_err();
+        assert!(err.to_string().contains("counters.gradient_steps is 9223372036854775807"), "{err}");
+        state.put("gradient_steps", -1i64).unwrap();
+        assert!(back.load(&state).is_err());
     }
 }

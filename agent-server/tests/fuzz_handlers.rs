@@ -11,7 +11,8 @@ use agent_server::rng::Rng;
 use agent_server::server::Options;
 use tonic::{Code, Request};
 
-const CLIENT_ERRORS: &[Code] = &[Code::InvalidArgument, Code::NotFound, Code::FailedPrecondition, Code::OutOfRange];
+const CLIENT_ERRORS: &[Code] =
+    &[Code::InvalidArgument, Code::NotFound, Code::FailedPrecondition, Code::OutOfRange, Code::ResourceExhausted];
 
 fn home_spec() -> pb::EnvSpec {
     pb::EnvSpec {

@@ -66,15 +66,21 @@ pub trait Policy: Sized {
 }
 
 /// The training half, owned by the trainer thread.
-pub trait Learner: Sized + Send {
+pub trait Learner: Sized + Send + 'static {
     /// A fresh learner for `spec`; with `weights`, it starts from them.
     fn build(cfg: &Config, spec: &EnvSpec, weights: Option<&Snapshot>) -> Self;
     fn spec(&self) -> &EnvSpec;
     /// One gradient step on a replayed batch; returns what it reports (loss terms,
-    /// gradient norms, `time/*` phases).
+    /// gradient norms, `time/*` phases). A [`NonFinite`] error means the step was
+    /// skipped (the trainer counts it and goes on); any other error stops the trainer.
     fn train_step(&mut self, batch: &Batch) -> Result<BTreeMap<String, f64>>;
     fn snapshot(&self, version: u64) -> Snapshot;
     /// The state a checkpoint holds, by name.
     fn components(&self) -> Vec<(&'static str, &dyn Component)>;
     fn components_mut(&mut self) -> Vec<(&'static str, &mut dyn Component)>;
 }
+
+/// A gradient step whose loss or gradient was not finite, and so was not taken.
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+pub struct NonFinite(pub String);

@@ -5,9 +5,8 @@ use std::collections::HashSet;
 
 use super::batching::{unique, Call};
 use super::recorder::frames;
-use super::session::unknown;
 use super::{ActionOut, Engine};
-use crate::agent::{Agent, Policy, Step};
+use crate::agent::{Agent, Choice, Policy, Step};
 use crate::error::Error;
 use crate::learn::trainer::Request;
 use crate::publish::Snapshot;
@@ -48,7 +47,8 @@ impl<A: Agent> Engine<A> {
         }
     }
 
-    /// Answers each call: a bad one alone gets its error, the others share one forward pass.
+    /// Answers each call: a bad one alone gets its error, the others share one forward
+    /// pass. Once the replies are out, the policy prepares these sessions' next steps.
     pub(super) fn act(&mut self, calls: Vec<Call>) {
         let mut good = Vec::with_capacity(calls.len());
         for (reply, items) in calls {
@@ -62,24 +62,33 @@ impl<A: Agent> Engine<A> {
         if good.is_empty() {
             return;
         }
-        let sizes: Vec<usize> = good.iter().map(|(_, items)| items.len()).collect();
-        let (replies, items): (Vec<_>, Vec<_>) = good.into_iter().unzip();
-        let items: Vec<(u64, RawObs)> = items.into_iter().flatten().collect();
         // Batching merges only calls of sessions not in the batch yet.
-        debug_assert!(unique(&items));
-        let actions = self.forward(items);
-        let ids: HashSet<u64> = actions.iter().map(|a| a.session).collect();
-        let mut actions = actions.into_iter();
-        for (reply, n) in replies.into_iter().zip(sizes) {
-            let _ = reply.send(Ok(actions.by_ref().take(n).collect()));
+        debug_assert!({
+            let ids: Vec<u64> = good.iter().flat_map(|(_, items)| items.iter().map(|(s, _)| *s)).collect();
+            ids.iter().collect::<HashSet<_>>().len() == ids.len()
+        });
+        let mut choices = self.forward(&good).into_iter();
+        let mut acted = HashSet::new();
+        for (reply, items) in good {
+            let choices: Vec<_> = choices.by_ref().take(items.len()).collect();
+            // A model that blew up must not reach an env, nor replay: the whole call fails.
+            let bad =
+                items.iter().zip(&choices).find(|(_, c)| !c.action.iter().chain(&c.residual).all(|x| x.is_finite()));
+            if let Some(((id, _), _)) = bad {
+                let _ = reply.send(Err(Error::Internal(format!(
+                    "session {id}: the model produced a non-finite action; nothing of this call was stored"
+                ))));
+                continue;
+            }
+            acted.extend(items.iter().map(|(id, _)| *id));
+            let _ = reply.send(Ok(self.apply(items, choices)));
         }
         let acting = self.acting.as_ref().expect("checked");
-        acting.policy.prepare(self.sessions.memories(&ids));
+        acting.policy.prepare(self.sessions.memories(&acted));
     }
 
     /// Everything about an `Act` that can be wrong, checked before any state changes.
     fn check_act(&self, items: &[(u64, RawObs)]) -> Result<(), Error> {
-        let acting = self.acting.as_ref().ok_or_else(|| Error::precondition("no session is open"))?;
         if items.is_empty() {
             return Err(Error::invalid("Act needs at least one item"));
         }
@@ -87,27 +96,40 @@ impl<A: Agent> Engine<A> {
             return Err(Error::invalid("a session appears twice in one Act"));
         }
         for (id, obs) in items {
-            self.sessions.get(*id).map_err(|_| unknown(*id))?.check_act(*id)?;
-            acting.spec.obs.check(obs).map_err(|e| e.for_session(*id))?;
+            // Unknown sessions first: after a restart the model may not exist yet, and the
+            // client must hear that its session is gone.
+            self.sessions.get(*id)?.check_act(*id)?;
+            let acting = self.acting.as_ref().ok_or_else(|| Error::precondition("no session is open"))?;
+            acting.spec.obs.check(obs, self.cfg.act.max_abs_value as f32).map_err(|e| e.for_session(*id))?;
         }
         Ok(())
     }
 
-    /// One forward pass for items that passed [`Engine::check_act`]; records each step.
-    fn forward(&mut self, items: Vec<(u64, RawObs)>) -> Vec<ActionOut> {
+    /// One forward pass for every item of calls that passed [`Engine::check_act`].
+    fn forward(&self, calls: &[Call]) -> Vec<Choice<<A::Policy as Policy>::Memory>> {
         let acting = self.acting.as_ref().expect("checked");
         let (spec, device) = (&acting.spec, self.cfg.device());
-        let steps: Vec<Step<'_, _>> = items
+        let steps: Vec<Step<'_, _>> = calls
             .iter()
+            .flat_map(|(_, items)| items)
             .map(|(id, raw)| {
                 let s = self.sessions.get(*id).expect("checked");
                 Step { obs: spec.obs.tensor(raw, device), memory: s.memory.as_ref(), deterministic: s.eval }
             })
             .collect();
-        let choices = acting.policy.act(&steps);
-        drop(steps);
-        self.store.count_pass(items.len());
-        let version = acting.policy.version();
+        self.store.count_pass(steps.len());
+        acting.policy.act(&steps)
+    }
+
+    /// Moves each session on with what the policy chose, records the step, and gives
+    /// the reply's actions.
+    fn apply(
+        &mut self,
+        items: Vec<(u64, RawObs)>,
+        choices: Vec<Choice<<A::Policy as Policy>::Memory>>,
+    ) -> Vec<ActionOut> {
+        let acting = self.acting.as_ref().expect("checked");
+        let (spec, version) = (&acting.spec, acting.policy.version());
         let mut out = Vec::with_capacity(items.len());
         let mut chunks = Vec::new();
         for ((id, raw), choice) in items.into_iter().zip(choices) {

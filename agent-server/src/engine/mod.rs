@@ -53,10 +53,28 @@ pub struct ActionOut {
 pub type Reply<T> = oneshot::Sender<Result<T, Error>>;
 
 pub enum Command {
-    Open { spec: EnvSpec, eval: bool, reply: Reply<(u64, EnvSpec)> },
-    Close { session: u64, reply: Reply<()> },
-    Act { items: Vec<(u64, RawObs)>, reply: Reply<Vec<ActionOut>> },
-    Observe { items: Vec<TransitionIn>, reply: Reply<u64> },
+    /// `peer`: the connection it came over.
+    Open {
+        spec: EnvSpec,
+        eval: bool,
+        peer: Option<std::net::SocketAddr>,
+        reply: Reply<(u64, EnvSpec)>,
+    },
+    /// `trusted`: the caller holds the server's token.
+    Close {
+        session: u64,
+        peer: Option<std::net::SocketAddr>,
+        trusted: bool,
+        reply: Reply<()>,
+    },
+    Act {
+        items: Vec<(u64, RawObs)>,
+        reply: Reply<Vec<ActionOut>>,
+    },
+    Observe {
+        items: Vec<TransitionIn>,
+        reply: Reply<u64>,
+    },
 }
 
 /// Cloneable handle the gRPC handlers use.
@@ -182,11 +200,11 @@ impl<A: Agent> Host for Engine<A> {
     fn serve(&mut self, cmd: Command) {
         match cmd {
             Command::Act { items, reply } => self.act(vec![(reply, items)]),
-            Command::Open { spec, eval, reply } => {
-                let _ = reply.send(self.open(spec, eval));
+            Command::Open { spec, eval, peer, reply } => {
+                let _ = reply.send(self.open(spec, eval, peer));
             }
-            Command::Close { session, reply } => {
-                let _ = reply.send(self.close(session));
+            Command::Close { session, peer, trusted, reply } => {
+                let _ = reply.send(self.close(session, peer, trusted));
             }
             Command::Observe { items, reply } => {
                 let _ = reply.send(self.observe(items));

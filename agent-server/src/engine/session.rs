@@ -3,7 +3,14 @@
 //! episode's end its memory is cleared). `Close` ends it; so does silence for
 //! `act.session_idle_s` (its client is gone). Either way the episode it left unfinished
 //! is stored as truncated, up to its last complete transition.
+//!
+//! Session ids are unguessable and never reused across restarts: the high 32 bits are
+//! this server process's random incarnation, the low 32 bits random per session. A call
+//! naming another incarnation's id is told that the server restarted.
+use std::collections::hash_map::RandomState;
 use std::collections::{HashMap, HashSet};
+use std::hash::BuildHasher;
+use std::net::SocketAddr;
 use std::time::{Duration, Instant};
 
 use super::recorder::{frames, Recorder};
@@ -29,6 +36,8 @@ pub struct Session<M> {
     pub recorder: Option<Recorder>,
     /// When a call last named this session.
     last_call: Instant,
+    /// The connection that opened it: the only one that may close it (without a token).
+    opener: Option<SocketAddr>,
 }
 
 impl<M> Session<M> {
@@ -52,30 +61,54 @@ impl<M> Session<M> {
 /// The open sessions, by id.
 pub struct Sessions<M> {
     open: HashMap<u64, Session<M>>,
-    next_id: u64,
+    incarnation: u32,
+    /// Keyed from the OS's randomness at start: ids no client can guess.
+    random: RandomState,
+    drawn: u64,
 }
 
 impl<M> Default for Sessions<M> {
     fn default() -> Self {
-        Sessions { open: HashMap::new(), next_id: 1 }
+        let random = RandomState::new();
+        let incarnation = (random.hash_one(u64::MAX) >> 32) as u32;
+        Sessions { open: HashMap::new(), incarnation, random, drawn: 0 }
     }
 }
 
 impl<M> Sessions<M> {
-    fn open(&mut self, eval: bool, recorder: Option<Recorder>) -> u64 {
-        let id = self.next_id;
-        self.next_id += 1;
-        let session = Session { eval, phase: Phase::Ready, memory: None, recorder, last_call: Instant::now() };
+    fn open(&mut self, eval: bool, recorder: Option<Recorder>, opener: Option<SocketAddr>) -> u64 {
+        let id = loop {
+            self.drawn += 1;
+            let low = self.random.hash_one(self.drawn) as u32;
+            let id = (self.incarnation as u64) << 32 | low as u64;
+            if low != 0 && !self.open.contains_key(&id) {
+                break id;
+            }
+        };
+        let session = Session { eval, phase: Phase::Ready, memory: None, recorder, last_call: Instant::now(), opener };
         self.open.insert(id, session);
         id
     }
 
     pub fn get(&self, id: u64) -> Result<&Session<M>, Error> {
-        self.open.get(&id).ok_or_else(|| unknown(id))
+        self.open.get(&id).ok_or_else(|| self.unknown(id))
     }
 
     pub fn get_mut(&mut self, id: u64) -> Result<&mut Session<M>, Error> {
-        self.open.get_mut(&id).ok_or_else(|| unknown(id))
+        let unknown = self.unknown(id);
+        self.open.get_mut(&id).ok_or(unknown)
+    }
+
+    /// Why `id` names no session: closed, never opened, or opened before a restart.
+    fn unknown(&self, id: u64) -> Error {
+        if (id >> 32) as u32 != self.incarnation && id != 0 {
+            Error::NotFound(format!(
+                "no open session {id}: it is not of this server's run (the server restarted since it was \
+                 opened, or it never was); open a new session"
+            ))
+        } else {
+            Error::NotFound(format!("no open session {id}"))
+        }
     }
 
     pub fn len(&self) -> usize {
@@ -118,13 +151,14 @@ impl<M> Session<M> {
     }
 }
 
-pub fn unknown(session: u64) -> Error {
-    Error::NotFound(format!("no open session {session}"))
-}
-
 /// The lifecycle commands.
 impl<A: Agent> Engine<A> {
-    pub(super) fn open(&mut self, spec: EnvSpec, eval: bool) -> Result<(u64, EnvSpec), Error> {
+    pub(super) fn open(
+        &mut self,
+        spec: EnvSpec,
+        eval: bool,
+        opener: Option<SocketAddr>,
+    ) -> Result<(u64, EnvSpec), Error> {
         match &self.acting {
             Some(acting) if acting.spec != spec => {
                 return Err(Error::precondition(format!(
@@ -135,14 +169,30 @@ impl<A: Agent> Engine<A> {
             Some(_) => {}
             None => self.install(&spec, None),
         }
+        let max = self.cfg.act.max_sessions;
+        if self.sessions.len() >= max {
+            return Err(Error::ResourceExhausted(format!(
+                "{max} sessions are open, the most this server takes (act.max_sessions): \
+                 close one, or wait for idle ones to be reclaimed"
+            )));
+        }
         let recorder = (!eval).then(|| Recorder::new(&spec.obs, self.cfg.replay.max_episode_steps));
-        let id = self.sessions.open(eval, recorder);
+        let id = self.sessions.open(eval, recorder, opener);
         self.store.count_sessions(self.sessions.len());
         Ok((id, spec))
     }
 
-    pub(super) fn close(&mut self, session: u64) -> Result<(), Error> {
-        self.end_session(session).ok_or_else(|| unknown(session))
+    /// Only the connection that opened a session may close it, unless the server has a
+    /// token (then whoever holds it is trusted with every session).
+    pub(super) fn close(&mut self, session: u64, caller: Option<SocketAddr>, trusted: bool) -> Result<(), Error> {
+        let opener = self.sessions.get(session)?.opener;
+        if !trusted && opener.is_some() && opener != caller {
+            return Err(Error::PermissionDenied(format!(
+                "session {session} was opened by another connection; only that one may close it"
+            )));
+        }
+        self.end_session(session).expect("open");
+        Ok(())
     }
 
     /// Removes a session and stores what it left unfinished.
@@ -172,10 +222,15 @@ impl<A: Agent> Engine<A> {
 
     /// Checks every transition before any state changes, so a bad call changes nothing.
     pub(super) fn observe(&mut self, items: Vec<TransitionIn>) -> Result<u64, Error> {
-        let spec = &self.acting.as_ref().ok_or_else(|| Error::precondition("no session is open"))?.spec;
         if items.is_empty() {
             return Err(Error::invalid("Observe needs at least one transition"));
         }
+        // Unknown sessions first: after a restart the model may not exist yet.
+        for t in &items {
+            self.sessions.get(t.session)?;
+        }
+        let spec = &self.acting.as_ref().ok_or_else(|| Error::precondition("no session is open"))?.spec;
+        let limit = self.cfg.act.max_abs_value as f32;
         let ids: Vec<u64> = items.iter().map(|t| t.session).collect();
         if ids.iter().collect::<HashSet<_>>().len() != ids.len() {
             return Err(Error::invalid("a session appears twice in one Observe"));
@@ -186,8 +241,14 @@ impl<A: Agent> Engine<A> {
             if !t.reward.is_finite() {
                 return Err(Error::invalid(format!("session {id}: reward must be finite, got {}", t.reward)));
             }
+            if t.reward.abs() > limit {
+                return Err(Error::invalid(format!(
+                    "session {id}: reward must be within ±{limit:e} (act.max_abs_value), got {:e}",
+                    t.reward
+                )));
+            }
             match (&t.final_obs, t.terminated || t.truncated) {
-                (Some(o), true) => spec.obs.check(o).map_err(|e| e.for_session(id))?,
+                (Some(o), true) => spec.obs.check(o, limit).map_err(|e| e.for_session(id))?,
                 (None, true) => {
                     return Err(Error::invalid(format!(
                         "session {id}: the transition that ends an episode must carry final_observation"

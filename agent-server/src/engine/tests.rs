@@ -4,6 +4,7 @@ use tch::{Device, Kind, Tensor};
 
 use super::*;
 use crate::agent::dreamer::Dreamer;
+use crate::error::Error;
 use crate::learn::replay::Replay;
 use crate::learn::trainer::Request;
 use crate::model::{self, ActInput};
@@ -28,7 +29,7 @@ fn polling_catches_a_prompt_command_and_yields_to_a_busy_trainer() {
     let sender = std::thread::spawn(move || {
         std::thread::sleep(Duration::from_millis(20));
         let (reply, _) = oneshot::channel();
-        tx.send(Command::Close { session: 9, reply }).unwrap();
+        tx.send(Command::Close { session: 9, peer: None, trusted: false, reply }).unwrap();
         tx
     });
     let start = Instant::now();
@@ -56,7 +57,8 @@ fn prepared_steps_match_the_full_acting_pass_across_new_weights() {
     let (trainer, requests) = TrainerHandle::detached();
     let (engine, thread) = Engine::<Dreamer>::spawn(cfg.clone(), store(), publication.clone(), trainer, None);
     let rt = tokio::runtime::Builder::new_current_thread().build().unwrap();
-    let (id, _) = rt.block_on(engine.call(|reply| Command::Open { spec: spec.clone(), eval: true, reply })).unwrap();
+    let (id, _) =
+        rt.block_on(engine.call(|reply| Command::Open { spec: spec.clone(), eval: true, peer: None, reply })).unwrap();
     let Ok(Request::Start { weights, .. }) = requests.recv() else { panic!("no Start") };
     let (vs, reference) = model::build(&cfg.model, &spec, Device::Cpu);
     weights.load_into(&vs);
@@ -100,6 +102,55 @@ fn prepared_steps_match_the_full_acting_pass_across_new_weights() {
         let step = TransitionIn { session: id, reward: 0.0, terminated: false, truncated: false, final_obs: None };
         rt.block_on(engine.call(|reply| Command::Observe { items: vec![step], reply })).unwrap();
     }
+    drop(engine);
+    thread.join().unwrap();
+}
+
+/// A model that produces a non-finite action fails the call with INTERNAL, naming the
+/// session, and nothing of the step is stored or changes the session's state.
+#[test]
+fn a_non_finite_action_fails_its_call_and_stores_nothing() {
+    let _rng = crate::torch_rng_lock();
+    let cfg = Config::preset("tiny").unwrap();
+    let spec =
+        EnvSpec { obs: ObsSpec::Vector { dim: 3 }, action: ActionSpace::Box { low: vec![-1.0], high: vec![1.0] } };
+    let (publication, store) = (Arc::new(Publication::default()), store());
+    let (trainer, requests) = TrainerHandle::detached();
+    let (engine, thread) = Engine::<Dreamer>::spawn(cfg.clone(), store.clone(), publication.clone(), trainer, None);
+    let rt = tokio::runtime::Builder::new_current_thread().build().unwrap();
+    let open = |eval| rt.block_on(engine.call(|reply| Command::Open { spec: spec.clone(), eval, peer: None, reply }));
+    let (id, _) = open(false).unwrap();
+    let (other, _) = open(false).unwrap();
+    let obs = || RawObs { shape: vec![3], uint8: vec![], float: vec![0.1, 0.2, 0.3] };
+    let act = |id| rt.block_on(engine.call(|reply| Command::Act { items: vec![(id, obs())], reply }));
+    let observe = |id| {
+        let step = TransitionIn { session: id, reward: 1.0, terminated: false, truncated: false, final_obs: None };
+        rt.block_on(engine.call(|reply| Command::Observe { items: vec![step], reply }))
+    };
+    act(id).unwrap();
+    observe(id).unwrap();
+    // Weights of NaN, as a blown-up trainer would publish them.
+    let Ok(Request::Start { weights, .. }) = requests.recv() else { panic!("no Start") };
+    let (vs, _) = model::build(&cfg.model, &spec, Device::Cpu);
+    weights.load_into(&vs);
+    tch::no_grad(|| {
+        for mut w in vs.trainable_variables() {
+            let _ = w.fill_(f64::NAN);
+        }
+    });
+    publication.publish(|v| Snapshot::of(&vs, v));
+    for session in [id, other] {
+        let err = act(session).unwrap_err();
+        assert!(
+            matches!(&err, Error::Internal(m) if m.contains(&format!("session {session}")) && m.contains("non-finite")),
+            "{err:?}"
+        );
+    }
+    // Nothing moved: each session may still act (not "Act again before Observe"), and
+    // the one step taken before is the only one counted.
+    assert!(matches!(act(id).unwrap_err(), Error::Internal(_)));
+    assert_eq!(Stats::get(&store.stats.steps_ingested), 1);
+    assert!(matches!(observe(id).unwrap_err(), Error::FailedPrecondition(_)));
     drop(engine);
     thread.join().unwrap();
 }

@@ -2,13 +2,14 @@
 //! One `train_step` trains world model, actor and critic together on one replayed batch.
 use std::collections::BTreeMap;
 
-use anyhow::{bail, Result};
+use anyhow::Result;
 use tch::{nn, Tensor};
 
 use super::imagine::imagine;
 use super::losses::{self, ReturnNorm};
 use super::optim::AdamW;
 use super::replay::Batch;
+use crate::agent::NonFinite;
 use crate::config::Config;
 use crate::model::{self, Group, ResWm};
 use crate::publish::Snapshot;
@@ -60,6 +61,7 @@ impl DreamerLearner {
         ensure_finite(&terms, "world-model")?;
         clock.lap(&mut terms, "time/wm_forward");
         terms.insert("wm/grad_norm".into(), self.opt_model.minimize(&wm_loss));
+        ensure_finite(&terms, "world-model gradient")?;
         clock.lap(&mut terms, "time/wm_backward");
 
         // Every posterior state of the window starts a rollout, with its a_{t-1}.
@@ -71,8 +73,10 @@ impl DreamerLearner {
         ensure_finite(&terms, "behaviour")?;
         clock.lap(&mut terms, "time/behavior_losses");
         terms.insert("actor/grad_norm".into(), self.opt_actor.minimize(&b.actor));
+        ensure_finite(&terms, "actor gradient")?;
         clock.lap(&mut terms, "time/actor_backward");
         terms.insert("critic/grad_norm".into(), self.opt_critic.minimize(&b.critic));
+        ensure_finite(&terms, "critic gradient")?;
         model::update_target(&self.vs, t.critic_ema);
         clock.lap(&mut terms, "time/critic_backward");
         Ok(terms)
@@ -95,9 +99,11 @@ impl Clock {
     }
 }
 
+/// A non-finite term ends the step before the next update: a world-model term skips the
+/// whole step, a behaviour term the actor's and the critic's updates.
 fn ensure_finite(terms: &BTreeMap<String, f64>, what: &str) -> Result<()> {
     if let Some((k, v)) = terms.iter().find(|(_, v)| !v.is_finite()) {
-        bail!("{what} loss term {k} is {v}: not finite (all terms: {terms:?})");
+        return Err(NonFinite(format!("{what} term {k} is {v}: not finite (all terms: {terms:?})")).into());
     }
     Ok(())
 }

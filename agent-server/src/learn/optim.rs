@@ -43,8 +43,8 @@ impl AdamW {
         self.apply(&grads)
     }
 
-    /// Clips `grads` to a global norm of `clip`, then takes one step.
-    /// Returns the gradient norm before clipping.
+    /// Clips `grads` to a global norm of `clip`, then takes one step; a non-finite norm
+    /// takes none. Returns the gradient norm before clipping.
     pub fn apply(&mut self, grads: &[Tensor]) -> f64 {
         tch::no_grad(|| {
             let defined: Vec<&Tensor> = grads.iter().filter(|g| g.defined()).collect();
@@ -55,7 +55,11 @@ impl AdamW {
                 .sum(tch::Kind::Float)
                 .sqrt()
                 .double_value(&[]);
-            let scale = if norm > self.clip && norm.is_finite() { self.clip / (norm + 1e-6) } else { 1.0 };
+            // A non-finite gradient would make every weight it touches non-finite: no step.
+            if !norm.is_finite() {
+                return norm;
+            }
+            let scale = if norm > self.clip { self.clip / (norm + 1e-6) } else { 1.0 };
             self.step += 1;
             let bc1 = 1.0 - self.beta1.powi(self.step as i32);
             let bc2 = 1.0 - self.beta2.powi(self.step as i32);
@@ -133,6 +137,16 @@ mod tests {
         opt.minimize(&loss);
         let got: Vec<f32> = p.detach().try_into().unwrap();
         assert!(got.iter().all(|&x| (x - 0.95).abs() < 1e-6), "{got:?}");
+    }
+
+    #[test]
+    fn a_non_finite_gradient_moves_nothing() {
+        let p = Tensor::ones([2], (Kind::Float, Device::Cpu)).set_requires_grad(true);
+        let mut opt = AdamW::new(vec![p.shallow_clone()], 0.1, 1e-8, 0.5, 1.0);
+        let loss = (&p * Tensor::from_slice(&[f32::INFINITY, 1.0])).sum(Kind::Float);
+        assert!(!opt.minimize(&loss).is_finite());
+        let got: Vec<f32> = p.detach().try_into().unwrap();
+        assert_eq!((got, opt.step), (vec![1.0, 1.0], 0));
     }
 
     #[test]

@@ -13,7 +13,7 @@ use tokio::sync::oneshot;
 
 use super::limiter::Limiter;
 use super::replay::{assemble, Replay};
-use crate::agent::{Agent, Learner};
+use crate::agent::{Agent, Learner, NonFinite};
 use crate::checkpoint::{self, Meta, Saved};
 use crate::config::Config;
 use crate::error::Error;
@@ -66,7 +66,7 @@ pub struct Run<L> {
 }
 
 impl<L: Learner> Run<L> {
-    /// Writes a checkpoint of this run into `dir`.
+    /// Writes a checkpoint of this run into `dir`, within `train.io_timeout_s`.
     pub fn save(&self, agent: &str, dir: &Path, cfg: &Config) -> anyhow::Result<PathBuf> {
         let meta = Meta {
             agent: agent.into(),
@@ -76,11 +76,18 @@ impl<L: Learner> Run<L> {
         let mut parts = self.learner.components();
         parts.push(("sampler", &self.sampler));
         parts.push(("counters", &self.counters));
-        checkpoint::save(dir, &meta, cfg, &parts)
+        checkpoint::save(dir, &meta, cfg, &parts, Duration::from_secs(cfg.train.io_timeout_s))
     }
 
-    /// Loads the checkpoint folder `path` for a server running agent `A` with `cfg`.
+    /// Loads the checkpoint folder `path` for a server running agent `A` with `cfg`,
+    /// within `train.io_timeout_s`.
     pub fn restore<A: Agent<Learner = L>>(path: &Path, cfg: &Config) -> anyhow::Result<Self> {
+        let (owned, cfg) = (path.to_path_buf(), cfg.clone());
+        let what = format!("reading the checkpoint {}", path.display());
+        checkpoint::within(Duration::from_secs(cfg.train.io_timeout_s), &what, move || Self::read::<A>(&owned, &cfg))
+    }
+
+    fn read<A: Agent<Learner = L>>(path: &Path, cfg: &Config) -> anyhow::Result<Self> {
         let saved = Saved::open(path)?;
         saved.check(A::NAME, cfg)?;
         let mut run =
@@ -101,6 +108,8 @@ pub fn resume<A: Agent>(path: &Path, cfg: &Config) -> anyhow::Result<Run<A::Lear
 pub struct Trainer {
     stop: Arc<AtomicBool>,
     thread: Option<JoinHandle<()>>,
+    /// Says when the thread is done, so a stop can wait for it with a limit.
+    done: Receiver<()>,
 }
 
 struct Shared {
@@ -123,6 +132,7 @@ impl Trainer {
         publication: Arc<Publication>,
     ) -> (Self, TrainerHandle) {
         let (tx, rx) = mpsc::channel();
+        let (done_tx, done) = mpsc::channel();
         let stop = Arc::new(AtomicBool::new(false));
         let shared = Shared { cfg, checkpoint_dir, replay, stats, publication, stop: stop.clone() };
         let thread = std::thread::Builder::new()
@@ -145,18 +155,24 @@ impl Trainer {
                         stats.set_trainer(TrainerState::Failed, format!("panic: {msg}"));
                     }
                 }
+                let _ = done_tx.send(());
             })
             .expect("spawn trainer thread");
-        (Trainer { stop, thread: Some(thread) }, TrainerHandle { tx })
+        (Trainer { stop, thread: Some(thread), done }, TrainerHandle { tx })
     }
 
     /// Asks the thread to stop after its current step (writing a final checkpoint where
-    /// a folder is configured) and waits for it.
-    pub fn join(mut self) {
+    /// a folder is configured) and waits for it at most `limit`; false if it did not stop
+    /// in time (it is blocked, and is left behind).
+    pub fn join(mut self, limit: Duration) -> bool {
         self.stop.store(true, Ordering::SeqCst);
+        if self.done.recv_timeout(limit).is_err() {
+            return false;
+        }
         if let Some(t) = self.thread.take() {
             let _ = t.join();
         }
+        true
     }
 }
 
@@ -226,8 +242,10 @@ fn run<A: Agent>(sh: &Shared, resumed: Option<Run<A::Learner>>, rx: Receiver<Req
     let t = &sh.cfg.train;
     let (b, l) = (t.batch_size as usize, t.seq_len as usize);
     let limiter = Limiter::new(t);
+    let mut skipped_in_a_row = 0;
 
     while !sh.stop.load(Ordering::SeqCst) {
+        sh.stats.trainer_alive();
         // Requests first, so Save and Load never wait behind a long prefill.
         loop {
             match rx.try_recv() {
@@ -268,7 +286,23 @@ fn run<A: Agent>(sh: &Shared, resumed: Option<Run<A::Learner>>, rx: Receiver<Req
         let batch = assemble(&picks, l, r.learner.spec(), sh.cfg.device());
         let terms = r.learner.train_step(&batch);
         sh.publication.set_trainer_busy(false);
-        let terms = terms?;
+        let terms = match terms {
+            Ok(terms) => {
+                skipped_in_a_row = 0;
+                terms
+            }
+            // One bad batch costs one step; a run of them means the model itself broke.
+            Err(e) if e.is::<NonFinite>() => {
+                skipped_in_a_row += 1;
+                sh.stats.skipped_steps.fetch_add(1, Ordering::SeqCst);
+                if skipped_in_a_row >= t.max_skipped_steps {
+                    return Err(e.context(format!("{skipped_in_a_row} gradient steps in a row were not finite")));
+                }
+                tracing::warn!("skipped a gradient step: {e:#}");
+                continue;
+            }
+            Err(e) => return Err(e),
+        };
         let steps = sh.stats.gradient_steps.fetch_add(1, Ordering::SeqCst) + 1;
         sh.stats.replayed_steps.fetch_add(limiter.per_step, Ordering::SeqCst);
         {

@@ -16,6 +16,7 @@ session id. ``agent.last`` holds what the server said about the last action:
 """
 from __future__ import annotations
 
+import logging
 import os
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -35,6 +36,7 @@ except ImportError as err:  # pragma: no cover - a set-up problem, not a code pa
     ) from err
 
 MAX_MESSAGE = 64 << 20
+_log = logging.getLogger("reswm_client")
 
 
 @dataclass(frozen=True)
@@ -76,24 +78,55 @@ def encode_obs(obs: np.ndarray) -> pb.Observation:
     return pb.Observation(shape=list(obs.shape), float_data=obs.astype(np.float32).ravel().tolist())
 
 
-class Session:
-    """One env's session on the server: ``act`` then ``observe``, step after step."""
+def _restarted(err: grpc.RpcError) -> bool:
+    """The server no longer knows the session because it restarted since it was opened."""
+    return err.code() == grpc.StatusCode.NOT_FOUND and "not of this server's run" in (err.details() or "")
 
-    def __init__(self, client: AgentClient, session_id: int, action_space: spaces.Space):
+
+class Session:
+    """One env's session on the server: ``act`` then ``observe``, step after step.
+
+    If the server restarts (it forgets every session), the next call reopens the
+    session and says so in a warning: an ``act`` goes on as the first step of a new
+    episode; an ``observe`` whose step the old server took is dropped."""
+
+    def __init__(self, client: AgentClient, session_id: int, observation_space: spaces.Space,
+                 action_space: spaces.Space, eval: bool):
         self.client = client
         self.id = session_id
+        self.observation_space = observation_space
         self.action_space = action_space
+        self._eval = eval
         self.last: Action | None = None
 
     def act(self, obs: np.ndarray):
         """The action for ``obs``, ready for ``env.step``."""
-        (self.last,) = self.client.act_many([(self, obs)])
+        try:
+            (self.last,) = self.client.act_many([(self, obs)])
+        except grpc.RpcError as err:
+            if not _restarted(err):
+                raise
+            self._reopen()
+            (self.last,) = self.client.act_many([(self, obs)])
         return self.last.env_action
 
     def observe(self, obs: np.ndarray, reward: float, terminated: bool, truncated: bool) -> int:
-        """Reports what ``env.step`` returned. ``obs`` crosses the wire only at an
-        episode's end (every other frame goes out with the next ``act``)."""
-        return self.client.observe_many([(self, obs, reward, terminated, truncated)])
+        """Reports what ``env.step`` returned; returns the server's count of stored steps
+        (0 where the server restarted and this step was lost). ``obs`` crosses the wire
+        only at an episode's end (every other frame goes out with the next ``act``)."""
+        try:
+            return self.client.observe_many([(self, obs, reward, terminated, truncated)])
+        except grpc.RpcError as err:
+            if not _restarted(err):
+                raise
+            self._reopen()
+            return 0
+
+    def _reopen(self) -> None:
+        old = self.id
+        self.id = self.client.open_session(self.observation_space, self.action_space, eval=self._eval).id
+        _log.warning("the agent server restarted: session %d is gone, reopened as session %d "
+                     "(the episode in progress starts again)", old, self.id)
 
     def close(self) -> None:
         self.client._stub.CloseSession(pb.CloseSessionRequest(session_id=self.id), timeout=self.client.timeout)
@@ -141,7 +174,7 @@ class AgentClient:
             pb.OpenSessionRequest(spec=env_spec(observation_space, action_space), eval=eval),
             timeout=self.timeout,
         )
-        return Session(self, reply.session_id, action_space)
+        return Session(self, reply.session_id, observation_space, action_space, eval)
 
     def act_many(self, batch: Sequence[tuple[Session, np.ndarray]]) -> list[Action]:
         """One call, one forward pass on the server, for many envs' observations."""
