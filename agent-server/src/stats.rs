@@ -191,7 +191,9 @@ mod tests {
     #[test]
     fn hand_edited_counters_are_refused() {
         let mut state = State::default();
-        Counters { gradient_steps: 3, model_version: 1, steps_ingested: 10, replayed_steps: 96 }.save(&mut state).unwrap();
+        Counters { gradient_steps: 3, model_version: 1, steps_ingested: 10, replayed_steps: 96 }
+            .save(&mut state)
+            .unwrap();
         let mut back = Counters::default();
         back.load(&state).unwrap();
         assert_eq!(back.gradient_steps, 3);

@@ -4,6 +4,7 @@
                                               # (--repeat 5: median over 5 servers; --set act.poll_us=0)
     python -m reswm_client.bench throughput   # aggregate actions/s with 1, 8 and 32 concurrent clients
     python -m reswm_client.bench client-loop  # runner steps/s against raw env stepping with rendering
+    python -m reswm_client.bench env-ranges   # largest |observation| and |reward| real envs produce
     python -m reswm_client.bench all
 
 Each starts its own server (preset ``cpu`` unless --preset says otherwise) with a 64x64x3
@@ -216,15 +217,52 @@ def client_loop(preset: str, steps: int, env_id: str = "dmc/cartpole-swingup") -
     print(f"| the agent's share per step | | {1e3 / served - 1e3 / raw:.2f} |")
 
 
+ENV_RANGES = ("dmc/cartpole-swingup", "dmc/reacher-easy", "dmc/cheetah-run", "dmc/walker-walk", "dmc/finger-spin",
+              "dmc/ball_in_cup-catch", "dmc/hopper-hop", "dmc/quadruped-run", "dmc/humanoid-run", "atari/pong",
+              "atari/breakout", "atari/ms_pacman", "atari/video_pinball")
+
+
+def env_ranges(steps: int, env_ids=ENV_RANGES) -> None:
+    """What ``act.max_abs_value`` must leave room for: the largest magnitudes a random
+    policy meets in real envs (dm-control from state, whose observations are floats;
+    Atari frames are uint8, so only their rewards count)."""
+    from reswm_envs import make_env
+
+    print(f"\n| env (random policy, {steps} agent steps) | largest abs(observation) | largest abs(reward) per step |")
+    print("|---|---:|---:|")
+    for env_id in env_ids:
+        dmc = env_id.startswith("dmc/")
+        env = make_env(env_id, **({"obs_type": "state"} if dmc else {}))
+        top_obs, top_reward = _largest(env, steps)
+        env.close()
+        print(f"| {env_id} | {f'{top_obs:.1f}' if dmc else '(uint8 frames)'} | {top_reward:.1f} |")
+
+
+def _largest(env, steps: int) -> tuple[float, float]:
+    """The largest abs(observation) and abs(reward) in ``steps`` random steps of ``env``."""
+    top = [0.0, 0.0]
+
+    def track(step):
+        top[0] = max(top[0], float(np.abs(np.asarray(step.obs, np.float64)).max()))
+        top[1] = max(top[1], abs(step.reward))
+
+    driver = Driver(env, RandomAgent(env.action_space, 0))
+    driver.on_step(track)
+    driver.reset(seed=0)
+    driver(steps=steps)
+    return top[0], top[1]
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("what", choices=["latency", "throughput", "client-loop", "all"])
+    parser.add_argument("what", choices=["latency", "throughput", "client-loop", "env-ranges", "all"])
     parser.add_argument("--preset", default="cpu")
     parser.add_argument("--calls", type=int, default=1000, help="timed Acts per latency row")
     parser.add_argument("--repeat", type=int, default=1, help="latency: fresh servers to take the median over")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="latency: server config override")
     parser.add_argument("--steps", type=int, default=300, help="Acts per client in the throughput rows")
     parser.add_argument("--loop-steps", type=int, default=1000)
+    parser.add_argument("--range-steps", type=int, default=3000, help="env-ranges: agent steps per env")
     a = parser.parse_args(argv)
     if a.what in ("latency", "all"):
         latency(a.preset, a.calls, a.repeat, a.set)
@@ -232,6 +270,8 @@ def main(argv=None) -> None:
         throughput(a.preset, a.steps)
     if a.what in ("client-loop", "all"):
         client_loop(a.preset, a.loop_steps)
+    if a.what == "env-ranges":
+        env_ranges(a.range_steps)
 
 
 if __name__ == "__main__":
