@@ -5,6 +5,7 @@
     python -m reswm_client.bench throughput   # aggregate actions/s with 1, 8 and 32 concurrent clients
     python -m reswm_client.bench client-loop  # runner steps/s against raw env stepping with rendering
     python -m reswm_client.bench env-ranges   # largest |observation| and |reward| real envs produce
+    python -m reswm_client.bench soak --minutes 30   # server RSS while clients churn sessions
     python -m reswm_client.bench all
 
 Each starts its own server (preset ``cpu`` unless --preset says otherwise) with a 64x64x3
@@ -17,6 +18,7 @@ import argparse
 import multiprocessing as mp
 import os
 import pathlib
+import threading
 import time
 
 import gymnasium as gym
@@ -253,9 +255,67 @@ def _largest(env, steps: int) -> tuple[float, float]:
     return top[0], top[1]
 
 
+def _rss_bytes(pid: int) -> int:
+    for line in pathlib.Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) * 1024
+    return 0
+
+
+def _churn(address: str, seed: int, stop: threading.Event, counts: dict) -> None:
+    """A client that opens sessions, steps them a random while, then closes, finishes or
+    abandons them (the server reclaims those after act.session_idle_s)."""
+    rng = np.random.default_rng(seed)
+    frames = _frames(4, seed)
+    with AgentClient(address, timeout=120) as c:
+        while not stop.is_set():
+            agent = c.open_session(OBS, ACT)
+            n = int(rng.integers(10, 300))
+            ends = rng.integers(3)  # 0: close mid-episode, 1: finish the episode, 2: abandon
+            for t in range(n):
+                agent.act(frames[t % 4])
+                agent.observe(frames[(t + 1) % 4], 0.1, False, ends == 1 and t == n - 1)
+                if stop.is_set():
+                    break
+            if ends == 2:
+                counts["abandoned"] += 1
+                continue
+            agent.close()
+            counts["closed"] += 1
+
+
+def soak(minutes: float, clients: int = 4, capacity: int = 20_000) -> None:
+    """Clients churn sessions for ``minutes`` while the trainer runs; the table gives the
+    server's resident memory every minute beside what replay holds."""
+    args = ["--set", f"replay.capacity_steps={capacity}", "--set", "act.session_idle_s=5",
+            "--set", "train.prefill_steps=500"]
+    print(f"\nSoak: preset tiny, 64x64x3 frames, {clients} clients churning sessions, replay capacity {capacity} steps,"
+          " act.session_idle_s=5\n")
+    print("| minute | server RSS MiB | replay steps | replay MiB (frames, actions, rewards) | open sessions | reclaimed "
+          "| closed / abandoned by clients | gradient steps |")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|")
+    with LocalServer(preset="tiny", args=tuple(args)) as server, AgentClient(server.address) as c:
+        stop, counts = threading.Event(), {"closed": 0, "abandoned": 0}
+        threads = [threading.Thread(target=_churn, args=(server.address, k, stop, counts)) for k in range(clients)]
+        for t in threads:
+            t.start()
+        start = time.monotonic()
+        for minute in range(int(minutes) + 1):
+            while time.monotonic() < start + 60 * minute:
+                time.sleep(0.5)
+            st = c.status()
+            rss = _rss_bytes(server.proc.pid) / 2**20
+            replay_mib = st.replay_steps * (OBS.shape[0] * OBS.shape[1] * OBS.shape[2] + 4 * (2 * ACT.shape[0] + 1)) / 2**20
+            print(f"| {minute} | {rss:.0f} | {st.replay_steps} | {replay_mib:.0f} | {st.open_sessions} | "
+                  f"{st.sessions_reclaimed} | {counts['closed']} / {counts['abandoned']} | {st.gradient_steps} |", flush=True)
+        stop.set()
+        for t in threads:
+            t.join()
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("what", choices=["latency", "throughput", "client-loop", "env-ranges", "all"])
+    parser.add_argument("what", choices=["latency", "throughput", "client-loop", "env-ranges", "soak", "all"])
     parser.add_argument("--preset", default="cpu")
     parser.add_argument("--calls", type=int, default=1000, help="timed Acts per latency row")
     parser.add_argument("--repeat", type=int, default=1, help="latency: fresh servers to take the median over")
@@ -263,6 +323,7 @@ def main(argv=None) -> None:
     parser.add_argument("--steps", type=int, default=300, help="Acts per client in the throughput rows")
     parser.add_argument("--loop-steps", type=int, default=1000)
     parser.add_argument("--range-steps", type=int, default=3000, help="env-ranges: agent steps per env")
+    parser.add_argument("--minutes", type=float, default=30, help="soak: how long")
     a = parser.parse_args(argv)
     if a.what in ("latency", "all"):
         latency(a.preset, a.calls, a.repeat, a.set)
@@ -272,6 +333,8 @@ def main(argv=None) -> None:
         client_loop(a.preset, a.loop_steps)
     if a.what == "env-ranges":
         env_ranges(a.range_steps)
+    if a.what == "soak":
+        soak(a.minutes)
 
 
 if __name__ == "__main__":
