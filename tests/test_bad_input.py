@@ -110,3 +110,13 @@ def test_non_finite_vector_observations_are_refused(client):
         assert "within ±1e6 (act.max_abs_value)" in err.value.details() and shown in err.value.details()
     agent.act(np.array([1e5, -1e5, 0.0], np.float32))  # the session is fine, and large values pass
     assert np.isfinite(agent.last.action).all()
+
+
+def test_an_unknown_method_is_told_what_the_server_serves(client):
+    for path in ("/reswm.v1.Agent/NoSuchMethod", "/no.such.Service/Call"):
+        call = client._channel.unary_unary(path, request_serializer=None, response_deserializer=None)
+        with pytest.raises(grpc.RpcError) as err:
+            call(b"", timeout=10)
+        assert err.value.code() == C.UNIMPLEMENTED, path
+        assert "this server serves reswm.v1.Agent" in err.value.details(), (path, err.value.details())
+    client.status()  # and it goes on serving

@@ -119,6 +119,7 @@ impl Server {
         let reporting = tokio::spawn(report_health(health, stats, stall));
         tracing::info!("listening on {}", listener.local_addr()?);
         let served = tonic::transport::Server::builder()
+            .layer(tower::util::MapResponseLayer::new(name_unimplemented))
             // Health stays open to probes without the token; it tells only SERVING or not.
             .add_service(health_service)
             .add_service(InterceptedService::new(
@@ -171,6 +172,23 @@ async fn report_health(health: tonic_health::server::HealthReporter, stats: Arc<
             last = Some(status);
         }
     }
+}
+
+/// tonic answers a method or service it does not know with UNIMPLEMENTED and no message;
+/// this one says what the server does serve.
+fn name_unimplemented<B>(mut response: http::Response<B>) -> http::Response<B> {
+    let headers = response.headers_mut();
+    let unimplemented = headers.get("grpc-status").is_some_and(|s| s == "12");
+    if unimplemented && headers.get("grpc-message").is_none_or(|m| m.is_empty()) {
+        headers.insert(
+            "grpc-message",
+            http::HeaderValue::from_static(
+                "unknown method: this server serves reswm.v1.Agent (OpenSession, CloseSession, Act, Observe, \
+                 Status, SaveCheckpoint, LoadCheckpoint) and grpc.health.v1.Health (Check, Watch)",
+            ),
+        );
+    }
+    response
 }
 
 /// Accepted connections with TCP_NODELAY: without it, a reply's small second write
