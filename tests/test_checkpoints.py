@@ -7,6 +7,7 @@ import time
 import grpc
 import numpy as np
 import pytest
+from gymnasium import spaces
 
 import reswm_envs
 from helpers import run_episode, wait_for_gradient_steps
@@ -16,6 +17,9 @@ from reswm_client._proto import agent_pb2 as pb
 # What every checkpoint folder holds: the learner's components, the trainer's, and what
 # the checkpoint is of.
 FILES = {"weights.ot", "optim_model.ot", "optim_actor.ot", "optim_critic.ot", "state.toml", "meta.toml", "config.toml"}
+# A restarted server reloads its replay and would go on training at once; with ratio 0
+# no gradient step is due any more, so its weights stay those of the checkpoint.
+FROZEN = ["--set", "train.train_ratio=0"]
 
 
 def train_a_little(client, steps=200, min_gradient_steps=10):
@@ -49,12 +53,13 @@ def test_save_over_rpc_and_resume_after_restart(server_factory, tmp_path):
 
     traces = []
     for _ in range(2):
-        again = server_factory(args=["--checkpoint-dir", str(ckpt)])
+        again = server_factory(args=["--checkpoint-dir", str(ckpt), *FROZEN])
         with AgentClient(again.address) as c:
             s = c.status()
-            # Counters come back as they were at the final checkpoint.
+            # Counters come back as they were at the final checkpoint, replay from its log.
             assert s.steps_ingested == 200
             assert s.gradient_steps == final_steps
+            assert (s.replay_steps, s.episodes_stored) == (200, 1)
             assert s.spec.observation.shape == [5]
             # No session yet, and yet the model is there: it acts with the saved weights.
             traces.append(eval_actions(c, env))
@@ -130,13 +135,16 @@ def test_kill_9_during_training_resumes_from_the_last_checkpoint(server_factory,
     (leftover / "weights.ot").write_bytes(b"half")
     traces = []
     for _ in range(2):
-        again = server_factory(args=args)  # replay is empty after a restart: no training
+        again = server_factory(args=args + FROZEN)
         assert not leftover.exists()
         with AgentClient(again.address) as c:
             s = c.status()
             assert s.gradient_steps == counters["gradient_steps"]
             assert s.model_version == counters["model_version"]
-            assert s.steps_ingested == counters["steps_ingested"]
+            # The 200 steps the client sent all reached the replay log before the kill,
+            # some of them after the checkpoint: the log's count is the one kept.
+            assert s.steps_ingested == 200 >= counters["steps_ingested"]
+            assert (s.replay_steps, s.episodes_stored) == (200, 1)
             env = reswm_envs.make("dmc/cartpole-swingup", obs_type="state")
             traces.append(eval_actions(c, env))
         again.proc.kill()
@@ -207,3 +215,35 @@ def test_a_checkpoint_that_would_block_is_refused_at_once_and_training_goes_on(s
         assert c.save_checkpoint().gradient_steps >= 10
         st = c.status()
         assert st.trainer_state == pb.TRAINING and st.trainer_stalled == "" and c.health() == "SERVING"
+
+
+def test_what_a_kill_9_costs_is_the_steps_since_the_last_flush(server_factory, tmp_path):
+    """Two sessions stream 50-step episodes while the trainer runs; a kill -9 comes when
+    each has sent 235 steps (four whole episodes and 35 steps of a fifth). With
+    replay.flush_every=10 the restart has everything up to each session's last flush."""
+    ckpt = tmp_path / "ckpt"
+    args = ["--checkpoint-dir", str(ckpt), "--set", "train.checkpoint_every=5", "--set", "replay.flush_every=10"]
+    server = server_factory(args=args)
+    space = spaces.Box(-1.0, 1.0, (3,), np.float32)
+    act_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
+    rng = np.random.default_rng(0)
+    with AgentClient(server.address) as c:
+        sessions = [c.open_session(space, act_space) for _ in range(2)]
+        for t in range(235):
+            for s in sessions:
+                s.act(rng.uniform(-1, 1, 3).astype(np.float32))
+                s.observe(rng.uniform(-1, 1, 3).astype(np.float32), 1.0, False, t % 50 == 49)
+        wait_for_gradient_steps(c, 5, timeout=30)
+        server.proc.kill()
+        server.proc.wait()
+    name, counters = _latest_meta(ckpt)
+    again = server_factory(args=args + FROZEN)
+    with AgentClient(again.address) as c:
+        s = c.status()
+        # Each session's open episode had 35 steps, 30 of them flushed; o_30 never came,
+        # so 29 transitions of each come back, as truncated episodes beside the 8 whole ones.
+        assert (s.episodes_stored, s.replay_steps) == (10, 8 * 50 + 2 * 29)
+        # Ingested counts what the last record written knew: at most a flush behind.
+        assert 470 - 2 * 10 <= s.steps_ingested <= 470
+        assert s.gradient_steps == counters["gradient_steps"] and s.trainer_state != pb.FAILED
+        assert s.replay_log_error == ""

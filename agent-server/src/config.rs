@@ -174,6 +174,9 @@ pub struct TrainConfig {
 pub struct ReplayConfig {
     pub capacity_steps: u64,
     pub max_episode_steps: usize,
+    /// Steps of an open episode between its writes to the replay log.
+    #[serde(default = "defaults::flush_every")]
+    pub flush_every: usize,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -205,6 +208,9 @@ mod defaults {
     }
     pub fn max_skipped_steps() -> u64 {
         10
+    }
+    pub fn flush_every() -> usize {
+        100
     }
     pub fn io_timeout_s() -> u64 {
         120

@@ -62,10 +62,16 @@ struct Args {
     device: Option<String>,
 
     /// Folder for checkpoints. If it holds one, the server resumes from it (weights,
-    /// optimiser state, return normaliser, sampler, counters; replay is not saved). A
-    /// final one is written at exit.
+    /// optimiser state, return normaliser, sampler, counters), and from the replay log
+    /// in CHECKPOINT_DIR/replay. A final checkpoint is written at exit.
     #[arg(long)]
     checkpoint_dir: Option<PathBuf>,
+
+    /// Folder for the replay log (default: CHECKPOINT_DIR/replay). Every stored episode,
+    /// and an open one's steps every replay.flush_every steps, are written there, and a
+    /// start reloads them.
+    #[arg(long)]
+    replay_dir: Option<PathBuf>,
 
     /// Print the resolved config as TOML and exit.
     #[arg(long)]
@@ -118,8 +124,13 @@ fn run() -> Result<()> {
     }
     tracing::info!("config:\n{}", cfg.to_toml());
 
-    let options =
-        Options { cfg, checkpoint_dir: args.checkpoint_dir, token, max_message_bytes: args.max_message_bytes };
+    let options = Options {
+        cfg,
+        checkpoint_dir: args.checkpoint_dir,
+        replay_dir: args.replay_dir,
+        token,
+        max_message_bytes: args.max_message_bytes,
+    };
     let runtime =
         tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().context("tokio runtime")?;
     runtime.block_on(async {

@@ -19,6 +19,7 @@ use crate::auth;
 use crate::checkpoint;
 use crate::config::Config;
 use crate::engine::{Engine, Store};
+use crate::learn::replay::log::ReplayLog;
 use crate::learn::replay::Replay;
 use crate::learn::trainer::{self, Trainer};
 use crate::pb::agent_server::AgentServer;
@@ -33,6 +34,8 @@ pub struct Options {
     pub cfg: Config,
     /// Where checkpoints go; a folder that holds one is resumed from.
     pub checkpoint_dir: Option<PathBuf>,
+    /// Where the replay log goes: `checkpoint_dir/replay` unless set; none without either.
+    pub replay_dir: Option<PathBuf>,
     /// The shared token every Agent call must carry, where set.
     pub token: Option<String>,
     /// Largest request decoded; bigger ones get OUT_OF_RANGE.
@@ -41,7 +44,7 @@ pub struct Options {
 
 impl Options {
     pub fn new(cfg: Config) -> Self {
-        Options { cfg, checkpoint_dir: None, token: None, max_message_bytes: 64 << 20 }
+        Options { cfg, checkpoint_dir: None, replay_dir: None, token: None, max_message_bytes: 64 << 20 }
     }
 }
 
@@ -94,7 +97,34 @@ impl Server {
         };
         let acting_start =
             resumed.as_ref().map(|r| (r.learner.spec().clone(), r.learner.snapshot(r.counters.model_version)));
-        let replay = Arc::new(Mutex::new(Replay::new(cfg.replay.capacity_steps)));
+        let mut replay = Replay::new(cfg.replay.capacity_steps);
+        let replay_dir =
+            options.replay_dir.clone().or_else(|| options.checkpoint_dir.as_ref().map(|d| d.join("replay")));
+        let log = match &replay_dir {
+            Some(dir) => {
+                let (log, loaded) = ReplayLog::open(dir, cfg.replay.capacity_steps)?;
+                for why in &loaded.dropped {
+                    tracing::warn!("replay log: {why}");
+                }
+                let (episodes, ingested) = (loaded.episodes.len(), loaded.ingested);
+                for ep in loaded.episodes {
+                    replay.add(ep);
+                }
+                // Steps that reached the log after the last checkpoint count too.
+                let counted = Stats::get(&stats.steps_ingested).max(ingested);
+                stats.steps_ingested.store(counted, std::sync::atomic::Ordering::SeqCst);
+                stats.episodes_stored.store(replay.episodes_added(), std::sync::atomic::Ordering::SeqCst);
+                stats.replay_steps.store(replay.steps(), std::sync::atomic::Ordering::SeqCst);
+                tracing::info!(
+                    "replay log {}: reloaded {episodes} episodes, {} steps in replay",
+                    dir.display(),
+                    replay.steps()
+                );
+                Some(Arc::new(Mutex::new(log)))
+            }
+            None => None,
+        };
+        let replay = Arc::new(Mutex::new(replay));
         let (trainer, handle) = Trainer::spawn::<A>(
             cfg.clone(),
             options.checkpoint_dir.clone(),
@@ -103,7 +133,7 @@ impl Server {
             stats.clone(),
             publication.clone(),
         );
-        let store = Store { replay: replay.clone(), stats: stats.clone() };
+        let store = Store { replay: replay.clone(), stats: stats.clone(), log };
         let (engine, acting) = Engine::<A>::spawn(cfg.clone(), store, publication, handle.clone(), acting_start);
         let service = AgentService::new(engine, handle, stats.clone(), cfg.clone(), A::NAME, options.token.is_some());
         Ok(Server { service, options, stats, replay, trainer, acting })

@@ -161,6 +161,7 @@ impl Agent for AgentService {
             sessions_reclaimed: Stats::get(&s.sessions_reclaimed),
             agent: self.agent.to_string(),
             skipped_steps: Stats::get(&s.skipped_steps),
+            replay_log_error: s.replay_log_error.lock().expect("stats lock").clone(),
             trainer_stalled: s
                 .trainer_stalled(std::time::Duration::from_secs(self.cfg.train.stall_s))
                 .unwrap_or_default(),

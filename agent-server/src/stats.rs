@@ -26,6 +26,8 @@ pub struct Stats {
     /// Sessions closed because no call named them for `act.session_idle_s`.
     pub sessions_reclaimed: AtomicU64,
     pub trainer: Mutex<TrainerStatus>,
+    /// The replay log's last write error; empty while writes succeed.
+    pub replay_log_error: Mutex<String>,
     /// When the trainer thread last came round its loop (ms since the Unix epoch; 0: not yet).
     pub trainer_alive_ms: AtomicU64,
     pub spec: Mutex<Option<EnvSpec>>,

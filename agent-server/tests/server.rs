@@ -101,7 +101,7 @@ async fn status_reports_the_train_ratio_limiter() {
 }
 
 /// A stop writes the final checkpoint; a server started on the same folder resumes its
-/// counters and acts before any session opens.
+/// counters and its replay, and acts before any session opens.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_stopped_server_checkpoints_and_a_new_one_resumes() {
     let dir = std::env::temp_dir().join(format!("reswm-server-test-{}", std::process::id()));
@@ -124,6 +124,8 @@ async fn a_stopped_server_checkpoints_and_a_new_one_resumes() {
     let mut c = again.client().await;
     let s = status(&mut c).await;
     assert_eq!(s.steps_ingested, 80);
+    // Replay came back from its log: four whole 20-step episodes, so no prefill again.
+    assert_eq!((s.replay_steps, s.episodes_stored), (80, 4));
     assert_eq!(s.gradient_steps, saved.meta.gradient_steps);
     assert!(s.spec.is_some());
     let open = pb::OpenSessionRequest { spec: Some(spec()), eval: true };

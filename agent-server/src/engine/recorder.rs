@@ -2,9 +2,10 @@
 //! episodes go. An episode that never ends is stored in chunks of
 //! `replay.max_episode_steps`, each truncated; the session and its model state go on
 //! across a chunk boundary.
-use std::sync::atomic::Ordering;
-use std::sync::{Arc, Mutex};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, OnceLock};
 
+use crate::learn::replay::log::{frames_slice, Record, ReplayLog, Steps};
 use crate::learn::replay::{Episode, EpisodeBuilder, Frames, Replay};
 use crate::spec::{ObsSpec, RawObs};
 use crate::stats::Stats;
@@ -13,20 +14,38 @@ pub struct Recorder {
     episode: EpisodeBuilder,
     obs: ObsSpec,
     max_steps: usize,
+    /// Names the episode's records in the replay log.
+    key: u64,
+    /// Steps already written to the log as parts.
+    flushed: usize,
+}
+
+/// A finished episode (or chunk, or what a closed session left), with what the replay
+/// log needs to write its end.
+pub struct Finished {
+    pub episode: Episode,
+    key: u64,
+    flushed: usize,
+}
+
+/// Keys unique across restarts: a random start per process, counted up.
+fn new_key() -> u64 {
+    static BASE: OnceLock<u64> = OnceLock::new();
+    static NEXT: AtomicU64 = AtomicU64::new(0);
+    let base =
+        *BASE.get_or_init(|| std::hash::BuildHasher::hash_one(&std::collections::hash_map::RandomState::new(), 0u8));
+    base.wrapping_add(NEXT.fetch_add(1, Ordering::Relaxed))
 }
 
 impl Recorder {
     pub fn new(obs: &ObsSpec, max_steps: usize) -> Self {
-        Recorder { episode: EpisodeBuilder::new(obs), obs: obs.clone(), max_steps }
+        Recorder { episode: EpisodeBuilder::new(obs), obs: obs.clone(), max_steps, key: new_key(), flushed: 0 }
     }
 
     /// `o_t` and what was chosen at it. An episode at its maximum length is cut here: the
     /// chunk returned ends in `o_t`, and the next chunk starts at it.
-    pub fn step(&mut self, obs: Frames, action: &[f32], input: &[f32]) -> Option<Episode> {
-        let chunk = (self.episode.len() >= self.max_steps).then(|| {
-            let full = std::mem::replace(&mut self.episode, EpisodeBuilder::new(&self.obs));
-            full.finish(obs.clone(), false, true)
-        });
+    pub fn step(&mut self, obs: Frames, action: &[f32], input: &[f32]) -> Option<Finished> {
+        let chunk = (self.episode.len() >= self.max_steps).then(|| self.finish(obs.clone(), false, true));
         self.episode.push_step(&obs, action, input);
         chunk
     }
@@ -36,15 +55,29 @@ impl Recorder {
         self.episode.push_reward(reward);
     }
 
+    /// The steps since the last part, once there are `every` of them.
+    pub fn part(&mut self, every: usize) -> Option<(u64, Steps)> {
+        let n = self.episode.len();
+        (n - self.flushed >= every).then(|| {
+            let steps = self.episode.steps_from(self.flushed);
+            self.flushed = n;
+            (self.key, steps)
+        })
+    }
+
     /// The episode, ended by `final_obs`; the next one starts empty.
-    pub fn finish(&mut self, final_obs: Frames, terminated: bool, truncated: bool) -> Episode {
+    pub fn finish(&mut self, final_obs: Frames, terminated: bool, truncated: bool) -> Finished {
         let ep = std::mem::replace(&mut self.episode, EpisodeBuilder::new(&self.obs));
-        ep.finish(final_obs, terminated, truncated)
+        let done =
+            Finished { episode: ep.finish(final_obs, terminated, truncated), key: self.key, flushed: self.flushed };
+        (self.key, self.flushed) = (new_key(), 0);
+        done
     }
 
     /// What a session that ends mid-episode leaves (see [`EpisodeBuilder::into_partial`]).
-    pub fn into_partial(self) -> Option<Episode> {
-        self.episode.into_partial()
+    pub fn into_partial(self) -> Option<Finished> {
+        let (key, flushed) = (self.key, self.flushed);
+        self.episode.into_partial().map(|episode| Finished { episode, key, flushed })
     }
 }
 
@@ -57,19 +90,49 @@ pub fn frames(obs: RawObs) -> Frames {
     }
 }
 
-/// Where recorded episodes go: the replay store, with the counters `Status` reports.
+/// Where recorded episodes go: the replay store and, with a checkpoint folder, the
+/// replay log on disk; with the counters `Status` reports.
 #[derive(Clone)]
 pub struct Store {
     pub replay: Arc<Mutex<Replay>>,
     pub stats: Arc<Stats>,
+    pub log: Option<Arc<Mutex<ReplayLog>>>,
 }
 
 impl Store {
-    pub fn add(&self, episode: Episode) {
+    pub fn add(&self, done: Finished) {
+        let ep = &done.episode;
+        let (len, o) = (ep.len(), ep.obs.len() / (ep.len() + 1));
+        let tail = tail(ep, done.flushed.min(len));
+        let end = Record::End {
+            key: done.key,
+            ingested: self.steps_ingested(),
+            steps: tail,
+            len: len as u32,
+            last: frames_slice(&ep.obs, len * o, (len + 1) * o),
+            terminated: ep.terminated,
+            truncated: ep.truncated,
+        };
+        self.write(&end);
         let mut replay = self.replay.lock().expect("replay lock");
-        replay.add(episode);
+        replay.add(done.episode);
         self.stats.episodes_stored.store(replay.episodes_added(), Ordering::SeqCst);
         self.stats.replay_steps.store(replay.steps(), Ordering::SeqCst);
+    }
+
+    /// An open episode's steps since its last part.
+    pub fn add_part(&self, key: u64, steps: Steps) {
+        self.write(&Record::Part { key, ingested: self.steps_ingested(), steps });
+    }
+
+    /// A failed write loses only this record: it is reported and acting goes on.
+    fn write(&self, record: &Record) {
+        let Some(log) = &self.log else { return };
+        if let Err(e) = log.lock().expect("replay log lock").append(record) {
+            let msg = format!("{e:#}");
+            tracing::error!("replay log: {msg}");
+            *self.stats.replay_log_error.lock().expect("stats lock") = msg;
+        }
     }
 
     pub fn count_step(&self) {
@@ -94,12 +157,25 @@ impl Store {
     }
 }
 
+/// Steps `from..` of a finished episode (without its final observation).
+fn tail(ep: &Episode, from: usize) -> Steps {
+    let n = ep.len();
+    let (o, a, u) = (ep.obs.len() / (n + 1), ep.actions.len() / n.max(1), ep.inputs.len() / n.max(1));
+    Steps {
+        first: from as u32,
+        obs: frames_slice(&ep.obs, from * o, n * o),
+        actions: ep.actions[from * a..].to_vec(),
+        inputs: ep.inputs[from * u..].to_vec(),
+        rewards: ep.rewards[from..].to_vec(),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
     fn step(r: &mut Recorder, t: usize) -> Option<Episode> {
-        r.step(Frames::F32(vec![t as f32]), &[0.5], &[0.1])
+        r.step(Frames::F32(vec![t as f32]), &[0.5], &[0.1]).map(|f| f.episode)
     }
 
     #[test]
@@ -110,7 +186,7 @@ mod tests {
             chunks.extend(step(&mut r, t));
             r.reward(t as f32);
         }
-        let ep = r.finish(Frames::F32(vec![8.0]), true, false);
+        let ep = r.finish(Frames::F32(vec![8.0]), true, false).episode;
         // Steps 0-2, 3-5 and 6-7: each chunk ends in the observation the next starts with.
         let obs = |e: &Episode| match &e.obs {
             Frames::F32(v) => v.clone(),

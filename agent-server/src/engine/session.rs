@@ -200,7 +200,7 @@ impl<A: Agent> Engine<A> {
         let session = self.sessions.open.remove(&id)?;
         self.store.count_sessions(self.sessions.len());
         if let Some(partial) = session.recorder.and_then(Recorder::into_partial) {
-            tracing::debug!(session = id, steps = partial.len(), "stored a partial episode as truncated");
+            tracing::debug!(session = id, steps = partial.episode.len(), "stored a partial episode as truncated");
             self.store.add(partial);
         }
         Some(())
@@ -262,7 +262,8 @@ impl<A: Agent> Engine<A> {
                 (None, false) => {}
             }
         }
-        let mut finished = Vec::new();
+        let (mut finished, mut parts) = (Vec::new(), Vec::new());
+        let flush_every = self.cfg.replay.flush_every.max(1);
         for t in items {
             let over = t.terminated || t.truncated;
             let s = self.sessions.get_mut(t.session).expect("checked");
@@ -273,8 +274,13 @@ impl<A: Agent> Engine<A> {
                 if over {
                     let final_obs = frames(t.final_obs.expect("checked"));
                     finished.push(recorder.finish(final_obs, t.terminated, t.truncated));
+                } else if self.store.log.is_some() {
+                    parts.extend(recorder.part(flush_every));
                 }
             }
+        }
+        for (key, steps) in parts {
+            self.store.add_part(key, steps);
         }
         for episode in finished {
             self.store.add(episode);

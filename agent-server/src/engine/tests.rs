@@ -13,7 +13,7 @@ use crate::spec::{ActionSpace, ObsSpec};
 use crate::stats::Stats;
 
 fn store() -> Store {
-    Store { replay: Arc::new(Mutex::new(Replay::new(10_000))), stats: Arc::new(Stats::default()) }
+    Store { replay: Arc::new(Mutex::new(Replay::new(10_000))), stats: Arc::new(Stats::default()), log: None }
 }
 
 /// Polling waits for a command that comes soon, and not at all while the trainer is

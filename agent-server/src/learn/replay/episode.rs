@@ -54,6 +54,21 @@ impl EpisodeBuilder {
         self.steps += 1;
     }
 
+    /// Steps `from..` with their rewards (those whose reward came), for the replay log.
+    pub fn steps_from(&self, from: usize) -> super::log::Steps {
+        let n = self.rewards.len();
+        let from = from.min(n);
+        let per = |len: usize| len.checked_div(self.steps).unwrap_or(0);
+        let (o, a, u) = (per(self.obs.len()), per(self.actions.len()), per(self.inputs.len()));
+        super::log::Steps {
+            first: from as u32,
+            obs: super::log::frames_slice(&self.obs, from * o, n * o),
+            actions: self.actions[from * a..n * a].to_vec(),
+            inputs: self.inputs[from * u..n * u].to_vec(),
+            rewards: self.rewards[from..n].to_vec(),
+        }
+    }
+
     /// The reward that followed the last step.
     pub fn push_reward(&mut self, reward: f32) {
         self.rewards.push(reward);

@@ -3,6 +3,7 @@
 mod batch;
 mod episode;
 mod frames;
+pub mod log;
 
 use std::collections::VecDeque;
 use std::sync::Arc;
