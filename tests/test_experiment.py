@@ -1,5 +1,10 @@
 """Experiment sweeps end to end: run folders, resume, and the report drawn from them."""
 import json
+import os
+import signal
+import subprocess
+import sys
+import time
 import tomllib
 
 from reswm_client import experiment, plots
@@ -47,3 +52,34 @@ def test_sweep_writes_run_folders_resumes_and_reports(tmp_path, capsys):
     assert len(pngs) == 2 and all(p.stat().st_size > 1000 for p in report.glob("*.png"))
     table = (report / "table.md").read_text()
     assert "V1 absolute" in table and "V4 full (ResWM)" in table and "random policy" in table
+
+
+def test_a_killed_run_resumes_from_its_last_evaluation(tmp_path):
+    """A sweep's process (and its server) is killed with SIGKILL mid-run; the same sweep
+    called again goes on from the last evaluation, with the server resuming from the
+    run's checkpoint and replay, and no evaluation point missing or twice."""
+    args = sweep_args(tmp_path) + ["--variants", "full", "--steps", "375", "--set", "train.checkpoint_every=5"]
+    proc = subprocess.Popen([sys.executable, "-m", "reswm_client.experiment", *args], start_new_session=True,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    metrics = tmp_path / "t" / "dmc-cartpole-swingup-action_repeat=8-obs_type=state" / "full" / "seed0" / "metrics.jsonl"
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline and proc.poll() is None:
+        rows = [json.loads(line) for line in metrics.read_text().splitlines()] if metrics.exists() else []
+        if any(r["type"] == "eval" and r["agent_steps"] == 125 for r in rows):
+            break
+        time.sleep(0.2)
+    os.killpg(proc.pid, signal.SIGKILL)  # the runner and its server, as a preemption would
+    proc.wait()
+    folder = metrics.parent
+    assert not (folder / "summary.json").exists()
+
+    assert experiment.main(args) == 0
+    rows = [json.loads(line) for line in metrics.read_text().splitlines()]
+    evals = [r["agent_steps"] for r in rows if r["type"] == "eval"]
+    assert evals == [0, 125, 250, 375]
+    assert [r["type"] for r in rows].count("random") == 1
+    walls = [r["wall_s"] for r in rows if r["type"] == "eval"]
+    assert walls == sorted(walls)
+    log = (folder / "server.log").read_text()
+    assert "resuming from" in log and "replay log" in log
+    assert json.loads((folder / "summary.json").read_text())["final"]["return_mean"] >= 0

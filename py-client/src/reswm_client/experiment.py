@@ -100,12 +100,35 @@ def wait_for_trainer(client: AgentClient, timeout: float = 600.0) -> float:
     return time.monotonic() - start
 
 
+def _resume_point(spec: RunSpec, folder: pathlib.Path) -> list[dict] | None:
+    """The metrics of an unfinished run of this same spec, up to its last evaluation
+    (what came after it is done again); None where there is nothing to resume."""
+    try:
+        if json.loads((folder / "run.json").read_text()) != asdict(spec):
+            return None
+        lines = (folder / "metrics.jsonl").read_text().splitlines()
+    except (OSError, ValueError):
+        return None
+    rows = []
+    for line in lines:
+        try:
+            rows.append(json.loads(line))
+        except ValueError:  # a line the stopped run was writing
+            break
+    evals = [i for i, r in enumerate(rows) if r.get("type") == "eval"]
+    return rows[: evals[-1] + 1] if evals and rows[0].get("type") == "random" else None
+
+
 def run_one(spec: RunSpec, folder: pathlib.Path, progress=print) -> dict:
-    """Trains and evaluates one agent; writes its folder; returns its summary."""
-    if folder.exists():
-        shutil.rmtree(folder)
-    folder.mkdir(parents=True)
-    (folder / "run.json").write_text(json.dumps(asdict(spec), indent=2))
+    """Trains and evaluates one agent; writes its folder; returns its summary. A run that
+    stopped part-way (preempted, killed) goes on from its last evaluation: its server
+    resumes from the checkpoint and replay in ``ckpt/``, and metrics.jsonl goes on."""
+    kept = _resume_point(spec, folder)
+    if kept is None:
+        if folder.exists():
+            shutil.rmtree(folder)
+        folder.mkdir(parents=True)
+        (folder / "run.json").write_text(json.dumps(asdict(spec), indent=2))
     env = make_env(spec.env, **spec.env_args)
     eval_env = make_env(spec.env, **spec.env_args)
     repeat = getattr(env, "action_repeat", 1)
@@ -115,56 +138,65 @@ def run_one(spec: RunSpec, folder: pathlib.Path, progress=print) -> dict:
         metrics.write(json.dumps(record) + "\n")
         metrics.flush()
 
-    rand = random_returns(eval_env, spec.random_episodes, spec.seed)
-    log({"type": "random", "returns": rand, "mean": float(np.mean(rand))})
+    if kept is None:
+        rand = random_returns(eval_env, spec.random_episodes, spec.seed)
+        log({"type": "random", "returns": rand, "mean": float(np.mean(rand))})
+    else:
+        for row in kept:
+            log(row)
+        rand = kept[0]["returns"]
+        progress(f"{spec.variant:>8} seed {spec.seed} | resuming at step {kept[-1]['agent_steps']}")
+    evals = [r for r in (kept or []) if r["type"] == "eval"]
+    # Where the run stands: its last evaluation's step, clock and waiting.
+    base = evals[-1]["agent_steps"] if evals else 0
     args = ["--seed", str(spec.seed), "--variant", spec.variant, "--checkpoint-dir", str(folder / "ckpt")]
     for s in spec.overrides:
         args += ["--set", s]
-    evals = []
     with LocalServer(preset=spec.preset, args=tuple(args), log_path=folder / "server.log") as server, \
             AgentClient(server.address) as client:
         (folder / "config.toml").write_text(client.status().config_toml)
-        start = time.monotonic()
-        waited = 0.0
+        start = time.monotonic() - (evals[-1]["wall_s"] if evals else 0.0)
+        waited = evals[-1]["waited_s"] if evals else 0.0
         agent = client.open_session(env.observation_space, env.action_space)
         driver = Driver(env, agent)
 
         @driver.on_episode
         def train_episode(ep: Episode) -> None:
             nonlocal waited
-            log({"type": "train", "agent_steps": driver.steps, "return": ep.ret,
+            log({"type": "train", "agent_steps": base + driver.steps, "return": ep.ret,
                  "wall_s": round(time.monotonic() - start, 1)})
             waited += wait_for_trainer(client)
 
-        driver.reset(seed=spec.seed)
+        driver.reset(seed=spec.seed + base)
         while True:
-            steps = driver.steps
-            episodes = evaluate(client, eval_env, spec.eval_episodes, seed=10_000 + steps)
-            s = client.status()
-            elapsed = time.monotonic() - start
-            row = {
-                "type": "eval",
-                "agent_steps": steps,
-                "env_steps": steps * repeat,
-                "wall_s": round(elapsed, 1),
-                "gradient_steps": s.gradient_steps,
-                "model_version": s.model_version,
-                "train_ratio": s.train_ratio,
-                "waited_s": round(waited, 1),
-                "losses": dict(s.losses),
-                "episodes": [{k: v for k, v in e.items() if k != "actions"} for e in episodes],
-                "trace": episodes[0]["actions"].tolist(),
-            }
-            for key in ("return", "length", "mean_abs_change", "smoothness", "energy"):
-                row[f"{key}_mean"] = float(np.mean([e[key] for e in episodes]))
-            row["return_std"] = float(np.std([e["return"] for e in episodes]))
-            log(row)
-            evals.append(row)
-            rate = s.gradient_steps / elapsed if elapsed > 0 else 0.0
-            left = elapsed / steps * (spec.steps - steps) if steps else float("nan")
-            progress(f"{spec.variant:>8} seed {spec.seed} | step {steps:>7}/{spec.steps} | eval "
-                     f"{row['return_mean']:7.1f} ± {row['return_std']:5.1f} | {rate:5.2f} grad/s | "
-                     f"{elapsed / 60:5.1f} min, ~{left / 60:5.1f} min left")
+            steps = base + driver.steps
+            if not (evals and evals[-1]["agent_steps"] == steps):  # else logged before a stop
+                episodes = evaluate(client, eval_env, spec.eval_episodes, seed=10_000 + steps)
+                s = client.status()
+                elapsed = time.monotonic() - start
+                row = {
+                    "type": "eval",
+                    "agent_steps": steps,
+                    "env_steps": steps * repeat,
+                    "wall_s": round(elapsed, 1),
+                    "gradient_steps": s.gradient_steps,
+                    "model_version": s.model_version,
+                    "train_ratio": s.train_ratio,
+                    "waited_s": round(waited, 1),
+                    "losses": dict(s.losses),
+                    "episodes": [{k: v for k, v in e.items() if k != "actions"} for e in episodes],
+                    "trace": episodes[0]["actions"].tolist(),
+                }
+                for key in ("return", "length", "mean_abs_change", "smoothness", "energy"):
+                    row[f"{key}_mean"] = float(np.mean([e[key] for e in episodes]))
+                row["return_std"] = float(np.std([e["return"] for e in episodes]))
+                log(row)
+                evals.append(row)
+                rate = s.gradient_steps / elapsed if elapsed > 0 else 0.0
+                left = elapsed / steps * (spec.steps - steps) if steps else float("nan")
+                progress(f"{spec.variant:>8} seed {spec.seed} | step {steps:>7}/{spec.steps} | eval "
+                         f"{row['return_mean']:7.1f} ± {row['return_std']:5.1f} | {rate:5.2f} grad/s | "
+                         f"{elapsed / 60:5.1f} min, ~{left / 60:5.1f} min left")
             if steps >= spec.steps:
                 break
             driver(steps=min(spec.eval_every, spec.steps - steps))
