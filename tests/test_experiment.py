@@ -78,6 +78,7 @@ def test_a_killed_run_resumes_from_its_last_evaluation(tmp_path):
     evals = [r["agent_steps"] for r in rows if r["type"] == "eval"]
     assert evals == [0, 125, 250, 375]
     assert [r["type"] for r in rows].count("random") == 1
+    assert [r["agent_steps"] for r in rows if r["type"] == "resume"] == [125]
     walls = [r["wall_s"] for r in rows if r["type"] == "eval"]
     assert walls == sorted(walls)
     log = (folder / "server.log").read_text()

@@ -115,7 +115,7 @@ def _resume_point(spec: RunSpec, folder: pathlib.Path) -> list[dict] | None:
             rows.append(json.loads(line))
         except ValueError:  # a line the stopped run was writing
             break
-    evals = [i for i, r in enumerate(rows) if r.get("type") == "eval"]
+    evals = [i for i, r in enumerate(rows) if r.get("type") == "eval"]  # (resume rows stay in place)
     return rows[: evals[-1] + 1] if evals and rows[0].get("type") == "random" else None
 
 
@@ -149,6 +149,8 @@ def run_one(spec: RunSpec, folder: pathlib.Path, progress=print) -> dict:
     evals = [r for r in (kept or []) if r["type"] == "eval"]
     # Where the run stands: its last evaluation's step, clock and waiting.
     base = evals[-1]["agent_steps"] if evals else 0
+    if evals:
+        log({"type": "resume", "agent_steps": base, "env_steps": base * repeat, "wall_s": evals[-1]["wall_s"]})
     args = ["--seed", str(spec.seed), "--variant", spec.variant, "--checkpoint-dir", str(folder / "ckpt")]
     for s in spec.overrides:
         args += ["--set", s]

@@ -33,8 +33,9 @@ def load_runs(root: pathlib.Path) -> dict:
         rows = [json.loads(line) for line in (folder / "metrics.jsonl").read_text().splitlines() if line]
         evals = [r for r in rows if r["type"] == "eval"]
         random = next((r["mean"] for r in rows if r["type"] == "random"), float("nan"))
+        resumes = [r["env_steps"] for r in rows if r["type"] == "resume"]
         env = summary["env"] + "".join(f" {k}={v}" for k, v in sorted(summary.get("env_args", {}).items()))
-        runs[env][summary["variant"]].append({"summary": summary, "evals": evals, "random": random})
+        runs[env][summary["variant"]].append({"summary": summary, "evals": evals, "random": random, "resumes": resumes})
     return runs
 
 
@@ -68,6 +69,10 @@ def curves(env: str, by_variant: dict, path: pathlib.Path) -> None:
         for ax, x in ((ax_steps, steps), (ax_wall, wall)):
             ax.plot(x, mean, label=label)
             ax.fill_between(x, mean - std, mean + std, alpha=0.2)
+    # Where a run went on in a new process (after a kill or a preemption).
+    resumes = sorted({x for seeds in by_variant.values() for r in seeds for x in r.get("resumes", [])})
+    for i, x in enumerate(resumes):
+        ax_steps.axvline(x, color="black", linestyle="--", linewidth=0.8, label="resumed" if i == 0 else None)
     random = np.mean([r["random"] for seeds in by_variant.values() for r in seeds])
     for ax, xlabel in ((ax_steps, "env steps"), (ax_wall, "wall-clock (min)")):
         ax.axhline(random, color="grey", linestyle=":", label="random policy")
