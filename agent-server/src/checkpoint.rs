@@ -381,13 +381,18 @@ mod tests {
         std::fs::remove_dir_all(&dir).unwrap();
     }
 
+    /// A fresh folder with one checkpoint of a toy at `step`: the folder and the checkpoint.
+    fn one_checkpoint(name: &str, step: u64) -> (PathBuf, PathBuf) {
+        let dir = std::env::temp_dir().join(format!("reswm-checkpoint-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let (cfg, toy) = (Config::preset("tiny").unwrap(), Toy { w: vec![1.0], n: 1 });
+        let path = save(&dir, &meta(step), &cfg, &[("a", &toy)], Duration::from_secs(30)).unwrap();
+        (dir, path)
+    }
+
     #[test]
     fn what_a_save_leaves_behind_is_cleaned_and_latest_stays_inside_its_folder() {
-        let dir = std::env::temp_dir().join(format!("reswm-checkpoint-clean-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        let cfg = Config::preset("tiny").unwrap();
-        let toy = Toy { w: vec![1.0], n: 1 };
-        let kept = save(&dir, &meta(7), &cfg, &[("a", &toy)], Duration::from_secs(30)).unwrap();
+        let (dir, kept) = one_checkpoint("clean", 7);
         std::fs::create_dir_all(dir.join(".tmp-ckpt-000000009-123-0")).unwrap();
         std::fs::write(dir.join(".latest.tmp"), "ckpt-000000009").unwrap();
         assert_eq!(clean(&dir), 2);
@@ -404,11 +409,7 @@ mod tests {
 
     #[test]
     fn a_fifo_is_refused_before_it_is_opened() {
-        let dir = std::env::temp_dir().join(format!("reswm-checkpoint-fifo-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        let cfg = Config::preset("tiny").unwrap();
-        let toy = Toy { w: vec![1.0], n: 1 };
-        let path = save(&dir, &meta(1), &cfg, &[("a", &toy)], Duration::from_secs(30)).unwrap();
+        let (dir, path) = one_checkpoint("fifo", 1);
         std::fs::remove_file(path.join("a.ot")).unwrap();
         let fifo = std::ffi::CString::new(path.join("a.ot").to_str().unwrap()).unwrap();
         // SAFETY: mkfifo only creates a file from a valid C string.
