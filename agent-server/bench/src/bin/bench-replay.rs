@@ -21,6 +21,13 @@ struct Args {
     /// Steps per episode.
     #[arg(long, default_value_t = 500)]
     episode: usize,
+    /// Steps written through the replay log on disk (then reloaded), in parts of 100
+    /// steps as the engine flushes an open episode; 0 skips it.
+    #[arg(long, default_value_t = 100_000)]
+    log_steps: usize,
+    /// Folder the log is written in (removed after).
+    #[arg(long, default_value = "/tmp/reswm-bench-replay-log")]
+    log_dir: std::path::PathBuf,
 }
 
 fn rss() -> u64 {
@@ -29,7 +36,7 @@ fn rss() -> u64 {
 
 fn main() -> anyhow::Result<()> {
     agent_server::keep_freed_memory();
-    let Args { steps, episode: ep_len } = Args::parse();
+    let Args { steps, episode: ep_len, log_steps, log_dir } = Args::parse();
     let obs = ObsSpec::Pixels { height: 64, width: 64, channels: 3 };
     let a = 6; // cheetah's action dimension: the largest of the cheap dm-control tasks
     let spec = EnvSpec { obs: obs.clone(), action: ActionSpace::Box { low: vec![-1.0; a], high: vec![1.0; a] } };
@@ -85,5 +92,68 @@ fn main() -> anyhow::Result<()> {
             (b * l) as f64 / per
         );
     }
+    if log_steps > 0 {
+        log(&log_dir, log_steps, ep_len, &frames)?;
+    }
+    Ok(())
+}
+
+/// The replay log: bytes on disk per step, write throughput, and the time a start takes
+/// to reload what it wrote.
+fn log(dir: &std::path::Path, steps: usize, ep_len: usize, frames: &[Frames]) -> anyhow::Result<()> {
+    use agent_server::learn::replay::log::{Record, ReplayLog, Steps};
+    let _ = std::fs::remove_dir_all(dir);
+    let (mut log, _) = ReplayLog::open(dir, steps as u64)?;
+    let part = 100.min(ep_len);
+    let (mut written, mut key) = (0usize, 0u64);
+    let start = Instant::now();
+    while written < steps {
+        key += 1;
+        for first in (0..ep_len).step_by(part) {
+            let n = part.min(ep_len - first);
+            let mut obs = Frames::U8(Vec::with_capacity(n * frames[0].len()));
+            for t in first..first + n {
+                obs.extend(&frames[t % frames.len()]);
+            }
+            let steps = Steps {
+                first: first as u32,
+                obs,
+                actions: vec![0.5; 6 * n],
+                inputs: vec![0.1; 6 * n],
+                rewards: vec![1.0; n],
+            };
+            log.append(&Record::Part { key, ingested: (written + first + n) as u64, steps })?;
+        }
+        let tail =
+            Steps { first: ep_len as u32, obs: Frames::U8(vec![]), actions: vec![], inputs: vec![], rewards: vec![] };
+        let last = frames[ep_len % frames.len()].clone();
+        log.append(&Record::End {
+            key,
+            ingested: (written + ep_len) as u64,
+            steps: tail,
+            len: ep_len as u32,
+            last,
+            terminated: false,
+            truncated: true,
+        })?;
+        written += ep_len;
+    }
+    let write_s = start.elapsed().as_secs_f64();
+    drop(log);
+    let disk: u64 = std::fs::read_dir(dir)?.filter_map(|e| e.ok()?.metadata().ok()).map(|m| m.len()).sum();
+    let start = Instant::now();
+    let (_, loaded) = ReplayLog::open(dir, steps as u64)?;
+    let reload_s = start.elapsed().as_secs_f64();
+    let reloaded: usize = loaded.episodes.iter().map(|e| e.len()).sum();
+    println!("\n| replay log on disk, {written} steps of 64x64x3 (random bytes: incompressible), parts of {part} steps | value |");
+    println!("|---|---:|");
+    println!("| bytes on disk per step | {:.0} |", disk as f64 / written as f64);
+    println!(
+        "| write throughput, MB/s (steps/s) | {:.0} ({:.0}) |",
+        disk as f64 / write_s / 1e6,
+        written as f64 / write_s
+    );
+    println!("| reload at start: s ({reloaded} steps back) | {reload_s:.2} |");
+    std::fs::remove_dir_all(dir)?;
     Ok(())
 }
