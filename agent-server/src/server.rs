@@ -4,6 +4,7 @@
 //! integration tests run the same server.
 use std::future::Future;
 use std::path::PathBuf;
+use std::sync::atomic::Ordering;
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::Duration;
@@ -97,33 +98,7 @@ impl Server {
         };
         let acting_start =
             resumed.as_ref().map(|r| (r.learner.spec().clone(), r.learner.snapshot(r.counters.model_version)));
-        let mut replay = Replay::new(cfg.replay.capacity_steps);
-        let replay_dir =
-            options.replay_dir.clone().or_else(|| options.checkpoint_dir.as_ref().map(|d| d.join("replay")));
-        let log = match &replay_dir {
-            Some(dir) => {
-                let (log, loaded) = ReplayLog::open(dir, cfg.replay.capacity_steps)?;
-                for why in &loaded.dropped {
-                    tracing::warn!("replay log: {why}");
-                }
-                let (episodes, ingested) = (loaded.episodes.len(), loaded.ingested);
-                for ep in loaded.episodes {
-                    replay.add(ep);
-                }
-                // Steps that reached the log after the last checkpoint count too.
-                let counted = Stats::get(&stats.steps_ingested).max(ingested);
-                stats.steps_ingested.store(counted, std::sync::atomic::Ordering::SeqCst);
-                stats.episodes_stored.store(replay.episodes_added(), std::sync::atomic::Ordering::SeqCst);
-                stats.replay_steps.store(replay.steps(), std::sync::atomic::Ordering::SeqCst);
-                tracing::info!(
-                    "replay log {}: reloaded {episodes} episodes, {} steps in replay",
-                    dir.display(),
-                    replay.steps()
-                );
-                Some(Arc::new(Mutex::new(log)))
-            }
-            None => None,
-        };
+        let (replay, log) = replay_store(&options, &stats)?;
         let replay = Arc::new(Mutex::new(replay));
         let (trainer, handle) = Trainer::spawn::<A>(
             cfg.clone(),
@@ -179,6 +154,30 @@ impl Server {
         tracing::info!("trainer joined; bye");
         Ok(())
     }
+}
+
+/// The replay store, reloaded from its log where there is one (`--replay-dir`, else the
+/// checkpoint folder's `replay/`), and the log to go on appending to.
+fn replay_store(options: &Options, stats: &Stats) -> Result<(Replay, Option<Arc<Mutex<ReplayLog>>>)> {
+    let capacity = options.cfg.replay.capacity_steps;
+    let mut replay = Replay::new(capacity);
+    let dir = options.replay_dir.clone().or_else(|| options.checkpoint_dir.as_ref().map(|d| d.join("replay")));
+    let Some(dir) = dir else { return Ok((replay, None)) };
+    let (log, loaded) = ReplayLog::open(&dir, capacity)?;
+    for why in &loaded.dropped {
+        tracing::warn!("replay log: {why}");
+    }
+    let episodes = loaded.episodes.len();
+    for ep in loaded.episodes {
+        replay.add(ep);
+    }
+    // Steps that reached the log after the last checkpoint count too.
+    let counted = Stats::get(&stats.steps_ingested).max(loaded.ingested);
+    stats.steps_ingested.store(counted, Ordering::SeqCst);
+    stats.episodes_stored.store(replay.episodes_added(), Ordering::SeqCst);
+    stats.replay_steps.store(replay.steps(), Ordering::SeqCst);
+    tracing::info!("replay log {}: reloaded {episodes} episodes, {} steps in replay", dir.display(), replay.steps());
+    Ok((replay, Some(Arc::new(Mutex::new(log)))))
 }
 
 /// Standard gRPC health (grpc.health.v1): SERVING for "" and "reswm.v1.Agent" while the
