@@ -34,6 +34,7 @@ out=docker-less-scripts/results/bench/bench.md
     echo "## Act over gRPC (python -m reswm_client.bench latency), with and without act.poll_us"
     .venv/bin/python -m reswm_client.bench latency --repeat 5
     .venv/bin/python -m reswm_client.bench latency --repeat 3 --set act.poll_us=0
+    .venv/bin/python -m reswm_client.bench latency --repeat 3 --replay-log
     echo
     echo "## Throughput and client loop (python -m reswm_client.bench throughput / client-loop)"
     .venv/bin/python -m reswm_client.bench throughput

@@ -18,6 +18,7 @@ import argparse
 import multiprocessing as mp
 import os
 import pathlib
+import tempfile
 import threading
 import time
 
@@ -86,10 +87,13 @@ def _time_acts(agent, frames, n: int, end_every: int | None = None) -> list[floa
     return timed.ms
 
 
-def _latency_once(preset: str, n: int, sets: list[str]) -> dict[str, list[float]]:
+def _latency_once(preset: str, n: int, sets: list[str], replay_log: bool = False) -> dict[str, list[float]]:
     # The trainer waits for prefill until an episode is stored, so "alone" means no
     # training at all; then episodes end and an unbounded train ratio keeps it busy.
     args = ["--set", "train.prefill_steps=200", "--set", "train.train_ratio=1e9"]
+    log_dir = tempfile.TemporaryDirectory(prefix="reswm-bench-log-") if replay_log else None
+    if log_dir is not None:  # every stored episode and every flush_every steps go to disk
+        args += ["--replay-dir", log_dir.name]
     for kv in sets:
         args += ["--set", kv]
     frames = _frames(32)
@@ -113,11 +117,12 @@ def _latency_once(preset: str, n: int, sets: list[str]) -> dict[str, list[float]
     return {"noop": noop, "alone": alone, "training": training}
 
 
-def latency(preset: str, n: int, repeat: int = 1, sets: list[str] = ()) -> None:
+def latency(preset: str, n: int, repeat: int = 1, sets: list[str] = (), replay_log: bool = False) -> None:
     """Each repeat starts a fresh server; the table gives the median over repeats of each
     run's p50 and p99, and their range (this VM's timings drift by tens of percent)."""
-    runs = [_latency_once(preset, n, list(sets)) for _ in range(repeat)]
+    runs = [_latency_once(preset, n, list(sets), replay_log) for _ in range(repeat)]
     extra = f", {' '.join(sets)}" if sets else ""
+    extra += ", replay log on disk" if replay_log else ""
     head = f"{n} calls" if repeat == 1 else f"{n} calls x {repeat} servers, median (range)"
     print(f"\n| Act over loopback gRPC, preset {preset}{extra}, 64x64x3 uint8, {head} | p50 ms | p99 ms |")
     print("|---|---:|---:|")
@@ -319,6 +324,7 @@ def main(argv=None) -> None:
     parser.add_argument("--preset", default="cpu")
     parser.add_argument("--calls", type=int, default=1000, help="timed Acts per latency row")
     parser.add_argument("--repeat", type=int, default=1, help="latency: fresh servers to take the median over")
+    parser.add_argument("--replay-log", action="store_true", help="latency: the server writes its replay log")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="latency: server config override")
     parser.add_argument("--steps", type=int, default=300, help="Acts per client in the throughput rows")
     parser.add_argument("--loop-steps", type=int, default=1000)
@@ -326,7 +332,7 @@ def main(argv=None) -> None:
     parser.add_argument("--minutes", type=float, default=30, help="soak: how long")
     a = parser.parse_args(argv)
     if a.what in ("latency", "all"):
-        latency(a.preset, a.calls, a.repeat, a.set)
+        latency(a.preset, a.calls, a.repeat, a.set, a.replay_log)
     if a.what in ("throughput", "all"):
         throughput(a.preset, a.steps)
     if a.what in ("client-loop", "all"):
