@@ -174,8 +174,7 @@ fn replay_store(options: &Options, stats: &Stats) -> Result<(Replay, Option<Arc<
     // Steps that reached the log after the last checkpoint count too.
     let counted = Stats::get(&stats.steps_ingested).max(loaded.ingested);
     stats.steps_ingested.store(counted, Ordering::SeqCst);
-    stats.episodes_stored.store(replay.episodes_added(), Ordering::SeqCst);
-    stats.replay_steps.store(replay.steps(), Ordering::SeqCst);
+    stats.count_replay(&replay);
     tracing::info!("replay log {}: reloaded {episodes} episodes, {} steps in replay", dir.display(), replay.steps());
     Ok((replay, Some(Arc::new(Mutex::new(log)))))
 }

@@ -5,6 +5,7 @@ use std::sync::atomic::{AtomicU32, AtomicU64, Ordering};
 use std::sync::Mutex;
 
 use crate::checkpoint::{Component, State};
+use crate::learn::replay::Replay;
 use crate::pb::TrainerState;
 use crate::spec::EnvSpec;
 
@@ -63,6 +64,12 @@ impl Stats {
 
     pub fn trainer(&self) -> TrainerStatus {
         self.trainer.lock().expect("stats lock").clone()
+    }
+
+    /// What replay holds now, and the episodes it was ever given.
+    pub fn count_replay(&self, replay: &Replay) {
+        self.episodes_stored.store(replay.episodes_added(), Ordering::SeqCst);
+        self.replay_steps.store(replay.steps(), Ordering::SeqCst);
     }
 
     /// The trainer thread is going round its loop now.

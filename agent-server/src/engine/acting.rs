@@ -108,7 +108,7 @@ impl<A: Agent> Engine<A> {
     /// One forward pass for every item of calls that passed [`Engine::check_act`].
     fn forward(&self, calls: &[Call]) -> Vec<Choice<<A::Policy as Policy>::Memory>> {
         let acting = self.acting.as_ref().expect("checked");
-        let (spec, device) = (&acting.spec, self.cfg.device());
+        let (spec, device) = (&acting.spec, self.device);
         let steps: Vec<Step<'_, _>> = calls
             .iter()
             .flat_map(|(_, items)| items)

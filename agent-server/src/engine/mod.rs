@@ -93,6 +93,8 @@ impl EngineHandle {
 
 pub struct Engine<A: Agent> {
     cfg: Config,
+    /// `cfg.device()`, resolved once: `auto` asks libtorch for CUDA, not on every Act.
+    device: tch::Device,
     acting: Option<Acting<A::Policy>>,
     sessions: Sessions<<A::Policy as Policy>::Memory>,
     store: Store,
@@ -107,6 +109,7 @@ const REAP_EVERY: Duration = Duration::from_secs(1);
 impl<A: Agent> Engine<A> {
     fn new(cfg: Config, store: Store, publication: Arc<Publication>, trainer: TrainerHandle) -> Self {
         Engine {
+            device: cfg.device(),
             cfg,
             acting: None,
             sessions: Sessions::default(),

@@ -5,7 +5,7 @@
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, OnceLock};
 
-use crate::learn::replay::log::{frames_slice, Record, ReplayLog, Steps};
+use crate::learn::replay::log::{Record, ReplayLog, Steps};
 use crate::learn::replay::{Episode, EpisodeBuilder, Frames, Replay};
 use crate::spec::{ObsSpec, RawObs};
 use crate::stats::Stats;
@@ -101,23 +101,22 @@ pub struct Store {
 
 impl Store {
     pub fn add(&self, done: Finished) {
-        let ep = &done.episode;
-        let (len, o) = (ep.len(), ep.obs.len() / (ep.len() + 1));
-        let tail = tail(ep, done.flushed.min(len));
-        let end = Record::End {
-            key: done.key,
-            ingested: self.steps_ingested(),
-            steps: tail,
-            len: len as u32,
-            last: frames_slice(&ep.obs, len * o, (len + 1) * o),
-            terminated: ep.terminated,
-            truncated: ep.truncated,
-        };
-        self.write(&end);
+        // The end record copies what no part holds: only with a log to write it to.
+        if self.log.is_some() {
+            let ep = &done.episode;
+            self.write(&Record::End {
+                key: done.key,
+                ingested: self.steps_ingested(),
+                steps: ep.steps_from(done.flushed),
+                len: ep.len() as u32,
+                last: ep.last_obs(),
+                terminated: ep.terminated,
+                truncated: ep.truncated,
+            });
+        }
         let mut replay = self.replay.lock().expect("replay lock");
         replay.add(done.episode);
-        self.stats.episodes_stored.store(replay.episodes_added(), Ordering::SeqCst);
-        self.stats.replay_steps.store(replay.steps(), Ordering::SeqCst);
+        self.stats.count_replay(&replay);
     }
 
     /// An open episode's steps since its last part.
@@ -154,19 +153,6 @@ impl Store {
     pub fn count_pass(&self, sessions: usize) {
         self.stats.act_forward_passes.fetch_add(1, Ordering::Relaxed);
         self.stats.act_items.fetch_add(sessions as u64, Ordering::Relaxed);
-    }
-}
-
-/// Steps `from..` of a finished episode (without its final observation).
-fn tail(ep: &Episode, from: usize) -> Steps {
-    let n = ep.len();
-    let (o, a, u) = (ep.obs.len() / (n + 1), ep.actions.len() / n.max(1), ep.inputs.len() / n.max(1));
-    Steps {
-        first: from as u32,
-        obs: frames_slice(&ep.obs, from * o, n * o),
-        actions: ep.actions[from * a..].to_vec(),
-        inputs: ep.inputs[from * u..].to_vec(),
-        rewards: ep.rewards[from..].to_vec(),
     }
 }
 

@@ -91,24 +91,12 @@ impl<M> Sessions<M> {
     }
 
     pub fn get(&self, id: u64) -> Result<&Session<M>, Error> {
-        self.open.get(&id).ok_or_else(|| self.unknown(id))
+        self.open.get(&id).ok_or_else(|| unknown(self.incarnation, id))
     }
 
     pub fn get_mut(&mut self, id: u64) -> Result<&mut Session<M>, Error> {
-        let unknown = self.unknown(id);
-        self.open.get_mut(&id).ok_or(unknown)
-    }
-
-    /// Why `id` names no session: closed, never opened, or opened before a restart.
-    fn unknown(&self, id: u64) -> Error {
-        if (id >> 32) as u32 != self.incarnation && id != 0 {
-            Error::NotFound(format!(
-                "no open session {id}: it is not of this server's run (the server restarted since it was \
-                 opened, or it never was); open a new session"
-            ))
-        } else {
-            Error::NotFound(format!("no open session {id}"))
-        }
+        let incarnation = self.incarnation;
+        self.open.get_mut(&id).ok_or_else(|| unknown(incarnation, id))
     }
 
     pub fn len(&self) -> usize {
@@ -148,6 +136,19 @@ impl<M> Session<M> {
                 "session {id}: Observe without an Act before it (each Act is followed by one Observe)"
             ))),
         }
+    }
+}
+
+/// Why `id` names no session: closed, never opened, or opened before a restart (its
+/// high half is not this run's `incarnation`).
+fn unknown(incarnation: u32, id: u64) -> Error {
+    if (id >> 32) as u32 != incarnation && id != 0 {
+        Error::NotFound(format!(
+            "no open session {id}: it is not of this server's run (the server restarted since it was \
+             opened, or it never was); open a new session"
+        ))
+    } else {
+        Error::NotFound(format!("no open session {id}"))
     }
 }
 

@@ -1,5 +1,6 @@
 //! Episodes: a finished one as replay stores it, and the builder the acting engine fills
 //! step by step.
+use super::log::{frames_slice, Steps};
 use super::Frames;
 use crate::spec::ObsSpec;
 
@@ -28,6 +29,23 @@ impl Episode {
     pub fn bytes(&self) -> usize {
         self.obs.bytes() + 4 * (self.actions.len() + self.inputs.len() + self.rewards.len())
     }
+
+    /// Values one step holds of observation, action and input.
+    fn widths(&self) -> (usize, usize, usize) {
+        let n = self.len().max(1);
+        (self.obs.len() / (self.len() + 1), self.actions.len() / n, self.inputs.len() / n)
+    }
+
+    /// Steps `from..` (without the final observation), for the replay log.
+    pub fn steps_from(&self, from: usize) -> Steps {
+        Steps::cut(&self.obs, &self.actions, &self.inputs, &self.rewards, self.widths(), from)
+    }
+
+    /// The final observation `o_len`.
+    pub fn last_obs(&self) -> Frames {
+        let o = self.widths().0;
+        frames_slice(&self.obs, self.len() * o, (self.len() + 1) * o)
+    }
 }
 
 /// An episode in progress, as the acting engine collects it step by step.
@@ -55,18 +73,10 @@ impl EpisodeBuilder {
     }
 
     /// Steps `from..` with their rewards (those whose reward came), for the replay log.
-    pub fn steps_from(&self, from: usize) -> super::log::Steps {
-        let n = self.rewards.len();
-        let from = from.min(n);
+    pub fn steps_from(&self, from: usize) -> Steps {
         let per = |len: usize| len.checked_div(self.steps).unwrap_or(0);
-        let (o, a, u) = (per(self.obs.len()), per(self.actions.len()), per(self.inputs.len()));
-        super::log::Steps {
-            first: from as u32,
-            obs: super::log::frames_slice(&self.obs, from * o, n * o),
-            actions: self.actions[from * a..n * a].to_vec(),
-            inputs: self.inputs[from * u..n * u].to_vec(),
-            rewards: self.rewards[from..n].to_vec(),
-        }
+        let widths = (per(self.obs.len()), per(self.actions.len()), per(self.inputs.len()));
+        Steps::cut(&self.obs, &self.actions, &self.inputs, &self.rewards, widths, from)
     }
 
     /// The reward that followed the last step.

@@ -35,6 +35,29 @@ pub struct Steps {
     pub rewards: Vec<f32>,
 }
 
+impl Steps {
+    /// Steps `from..` of an episode's flat buffers, as many as have their reward;
+    /// `(o, a, u)` are the values one step holds of observation, action and input.
+    pub fn cut(
+        obs: &Frames,
+        actions: &[f32],
+        inputs: &[f32],
+        rewards: &[f32],
+        (o, a, u): (usize, usize, usize),
+        from: usize,
+    ) -> Steps {
+        let n = rewards.len();
+        let from = from.min(n);
+        Steps {
+            first: from as u32,
+            obs: frames_slice(obs, from * o, n * o),
+            actions: actions[from * a..n * a].to_vec(),
+            inputs: inputs[from * u..n * u].to_vec(),
+            rewards: rewards[from..n].to_vec(),
+        }
+    }
+}
+
 #[derive(Debug, Clone, PartialEq)]
 pub enum Record {
     /// Steps of an episode still open.
