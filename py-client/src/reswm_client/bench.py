@@ -25,6 +25,7 @@ import time
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
+from gymnasium.wrappers import TimeLimit
 
 from reswm_client.client import AgentClient
 from reswm_client.driver import Driver, RandomAgent
@@ -277,11 +278,8 @@ def _churn(address: str, seed: int, stop: threading.Event, counts: dict) -> None
             agent = c.open_session(OBS, ACT)
             n = int(rng.integers(10, 300))
             ends = rng.integers(3)  # 0: close mid-episode, 1: finish the episode, 2: abandon
-            for t in range(n):
-                agent.act(frames[t % 4])
-                agent.observe(frames[(t + 1) % 4], 0.1, False, ends == 1 and t == n - 1)
-                if stop.is_set():
-                    break
+            # A finished episode ends at its time limit; the others are left open.
+            Driver(TimeLimit(_Frames(frames), n) if ends == 1 else _Frames(frames), agent)(steps=n)
             if ends == 2:
                 counts["abandoned"] += 1
                 continue
