@@ -44,6 +44,14 @@ out=docker-less-scripts/results/bench/bench.md
     echo
     "$bin/bench-replay"
     echo
+    echo "The replay log on real frames (random actions), raw and zstd-compressed:"
+    for task in cartpole-swingup walker-walk; do
+        frames="/tmp/reswm-frames-$task.u8"
+        .venv/bin/python -m reswm_client.bench frames --env "dmc/$task" --range-steps 2000 --out "$frames" >/dev/null 2>&1
+        "$bin/bench-replay" --steps 1000 --frames "$frames" | tail -5
+        rm -f "$frames"
+    done
+    echo
     echo "## Load test: 32 Rust clients, vector observations, trainer running (load-test)"
     echo
     "$bin/load-test" --clients 32 --preset cpu

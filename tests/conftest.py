@@ -9,8 +9,9 @@ def server_factory(tmp_path):
     """Starts servers (preset ``tiny`` unless told otherwise) and stops them after the test."""
     started = []
 
-    def start(preset="tiny", args=()):
-        server = LocalServer(preset=preset, args=tuple(args), log_path=tmp_path / f"server{len(started)}.log")
+    def start(preset="tiny", args=(), launcher=()):
+        server = LocalServer(preset=preset, args=tuple(args), log_path=tmp_path / f"server{len(started)}.log",
+                             launcher=tuple(launcher))
         started.append(server.start())
         return server
 

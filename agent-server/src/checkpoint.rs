@@ -111,28 +111,54 @@ fn write(dir: &Path, meta: &Meta, config: &str, states: Vec<(String, State)>) ->
     let name = format!("ckpt-{:09}", meta.gradient_steps);
     static SAVES: AtomicU64 = AtomicU64::new(0);
     let tmp = dir.join(format!("{TMP}{name}-{}-{}", std::process::id(), SAVES.fetch_add(1, Ordering::Relaxed)));
-    std::fs::create_dir_all(&tmp)?;
+    let written = write_into(dir, &tmp, &name, meta, config, states);
+    if written.is_err() {
+        // What a failed save wrote would only fill a full disk further.
+        let _ = std::fs::remove_dir_all(&tmp);
+        let _ = std::fs::remove_file(dir.join(LATEST_TMP));
+    }
+    written
+}
+
+fn write_into(
+    dir: &Path,
+    tmp: &Path,
+    name: &str,
+    meta: &Meta,
+    config: &str,
+    states: Vec<(String, State)>,
+) -> Result<PathBuf> {
+    std::fs::create_dir_all(tmp).with_context(|| format!("creating {}", tmp.display()))?;
     let mut values = toml::Table::new();
     for (part, state) in states {
         if !state.tensors.is_empty() {
             let named: Vec<(&str, &Tensor)> = state.tensors.iter().map(|(k, t)| (k.as_str(), t)).collect();
-            Tensor::save_multi(&named, tmp.join(format!("{part}.ot"))).map_err(|e| torch_error(&part, e))?;
+            // Serialised in memory and written here: libtorch writing a file itself aborts
+            // the process when the disk is full (its writer throws from a destructor).
+            let mut bytes = Vec::new();
+            Tensor::save_multi_to_stream(&named, &mut bytes).map_err(|e| torch_error(&part, e))?;
+            let path = tmp.join(format!("{part}.ot"));
+            std::fs::write(&path, bytes).with_context(|| format!("writing {}", path.display()))?;
         }
         values.insert(part, toml::Value::Table(state.values));
     }
-    std::fs::write(tmp.join("state.toml"), toml::to_string(&values)?)?;
-    std::fs::write(tmp.join("meta.toml"), toml::to_string(meta)?)?;
-    std::fs::write(tmp.join("config.toml"), config)?;
-    sync_dir(&tmp)?;
-    let final_dir = dir.join(&name);
+    let put = |file: &str, text: &str| {
+        let path = tmp.join(file);
+        std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))
+    };
+    put("state.toml", &toml::to_string(&values)?)?;
+    put("meta.toml", &toml::to_string(meta)?)?;
+    put("config.toml", config)?;
+    sync_dir(tmp)?;
+    let final_dir = dir.join(name);
     let _ = std::fs::remove_dir_all(&final_dir);
-    std::fs::rename(&tmp, &final_dir).context("renaming the checkpoint into place")?;
+    std::fs::rename(tmp, &final_dir).context("renaming the checkpoint into place")?;
     let latest_tmp = dir.join(LATEST_TMP);
-    std::fs::write(&latest_tmp, format!("{name}\n"))?;
+    std::fs::write(&latest_tmp, format!("{name}\n")).with_context(|| format!("writing {}", latest_tmp.display()))?;
     std::fs::File::open(&latest_tmp)?.sync_all()?;
     std::fs::rename(&latest_tmp, dir.join("latest"))?;
     sync_dir(dir)?;
-    prune(dir, &name, KEEP);
+    prune(dir, name, KEEP);
     Ok(final_dir)
 }
 

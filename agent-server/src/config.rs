@@ -177,6 +177,9 @@ pub struct ReplayConfig {
     /// Steps of an open episode between its writes to the replay log.
     #[serde(default = "defaults::flush_every")]
     pub flush_every: usize,
+    /// zstd level of uint8 frames in the replay log; 0 stores them raw.
+    #[serde(default = "defaults::zstd_level")]
+    pub zstd_level: i32,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -211,6 +214,9 @@ mod defaults {
     }
     pub fn flush_every() -> usize {
         100
+    }
+    pub fn zstd_level() -> i32 {
+        1
     }
     pub fn io_timeout_s() -> u64 {
         120
@@ -311,6 +317,9 @@ impl Config {
         }
         if self.act.threads < 1 || t.threads < 1 {
             bail!("act.threads and train.threads must be >= 1");
+        }
+        if !(0..=19).contains(&self.replay.zstd_level) {
+            bail!("replay.zstd_level must be in 0..=19 (0: raw), got {}", self.replay.zstd_level);
         }
         if self.replay.max_episode_steps < 1 {
             bail!("replay.max_episode_steps must be >= 1, got {}", self.replay.max_episode_steps);

@@ -21,6 +21,7 @@ use crate::checkpoint;
 use crate::config::Config;
 use crate::engine::{Engine, Store};
 use crate::learn::replay::log::ReplayLog;
+use crate::learn::replay::writer::LogWriter;
 use crate::learn::replay::Replay;
 use crate::learn::trainer::{self, Trainer};
 use crate::pb::agent_server::AgentServer;
@@ -158,14 +159,18 @@ impl Server {
 
 /// The replay store, reloaded from its log where there is one (`--replay-dir`, else the
 /// checkpoint folder's `replay/`), and the log to go on appending to.
-fn replay_store(options: &Options, stats: &Stats) -> Result<(Replay, Option<Arc<Mutex<ReplayLog>>>)> {
+fn replay_store(options: &Options, stats: &Arc<Stats>) -> Result<(Replay, Option<Arc<LogWriter>>)> {
     let capacity = options.cfg.replay.capacity_steps;
     let mut replay = Replay::new(capacity);
     let dir = options.replay_dir.clone().or_else(|| options.checkpoint_dir.as_ref().map(|d| d.join("replay")));
     let Some(dir) = dir else { return Ok((replay, None)) };
-    let (log, loaded) = ReplayLog::open(&dir, capacity)?;
+    let (log, loaded) = ReplayLog::open(&dir, capacity, options.cfg.replay.zstd_level)?;
     for why in &loaded.dropped {
         tracing::warn!("replay log: {why}");
+    }
+    if let Some(e) = loaded.write_error {
+        tracing::error!("replay log: {e}; serving on, new episodes are kept in memory only until it can write");
+        *stats.replay_log_error.lock().expect("stats lock") = e;
     }
     let episodes = loaded.episodes.len();
     for ep in loaded.episodes {
@@ -176,12 +181,14 @@ fn replay_store(options: &Options, stats: &Stats) -> Result<(Replay, Option<Arc<
     stats.steps_ingested.store(counted, Ordering::SeqCst);
     stats.count_replay(&replay);
     tracing::info!("replay log {}: reloaded {episodes} episodes, {} steps in replay", dir.display(), replay.steps());
-    Ok((replay, Some(Arc::new(Mutex::new(log)))))
+    Ok((replay, Some(Arc::new(LogWriter::spawn(log, stats.clone())))))
 }
 
 /// Standard gRPC health (grpc.health.v1): SERVING for "" and "reswm.v1.Agent" while the
-/// trainer is alive, NOT_SERVING once it has failed or while it is stalled (acting still
-/// answers, but a run whose training stopped should not look healthy to a probe).
+/// trainer is alive and the run is durable; NOT_SERVING once the trainer has failed,
+/// while it is stalled, or while checkpoints or the replay log fail to reach the disk.
+/// Acting still answers meanwhile, but a run whose training stopped, or that a restart
+/// would not bring back whole, should not look healthy to a probe.
 async fn report_health(health: tonic_health::server::HealthReporter, stats: Arc<Stats>, stall: Duration) {
     use tonic_health::ServingStatus;
     let mut last = None;
@@ -189,7 +196,7 @@ async fn report_health(health: tonic_health::server::HealthReporter, stats: Arc<
     loop {
         tick.tick().await;
         let failed = stats.trainer().state == TrainerState::Failed;
-        let status = if failed || stats.trainer_stalled(stall).is_some() {
+        let status = if failed || stats.trainer_stalled(stall).is_some() || stats.not_durable().is_some() {
             ServingStatus::NotServing
         } else {
             ServingStatus::Serving

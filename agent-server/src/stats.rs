@@ -29,6 +29,10 @@ pub struct Stats {
     pub trainer: Mutex<TrainerStatus>,
     /// The replay log's last write error; empty while writes succeed.
     pub replay_log_error: Mutex<String>,
+    /// Replay log writes that failed, ever.
+    pub replay_log_failed_writes: AtomicU64,
+    /// The last checkpoint save's error; empty once a save succeeds.
+    pub checkpoint_error: Mutex<String>,
     /// When the trainer thread last came round its loop (ms since the Unix epoch; 0: not yet).
     pub trainer_alive_ms: AtomicU64,
     pub spec: Mutex<Option<EnvSpec>>,
@@ -70,6 +74,18 @@ impl Stats {
     pub fn count_replay(&self, replay: &Replay) {
         self.episodes_stored.store(replay.episodes_added(), Ordering::SeqCst);
         self.replay_steps.store(replay.steps(), Ordering::SeqCst);
+    }
+
+    /// Why this run would not come back whole after a restart: the last checkpoint save
+    /// or the last replay log write failed. None while both succeed.
+    pub fn not_durable(&self) -> Option<String> {
+        let checkpoint = self.checkpoint_error.lock().expect("stats lock");
+        let log = self.replay_log_error.lock().expect("stats lock");
+        match (checkpoint.is_empty(), log.is_empty()) {
+            (true, true) => None,
+            (false, _) => Some(format!("checkpoint: {checkpoint}")),
+            (true, false) => Some(format!("replay log: {log}")),
+        }
     }
 
     /// The trainer thread is going round its loop now.

@@ -5,7 +5,8 @@
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, OnceLock};
 
-use crate::learn::replay::log::{Record, ReplayLog, Steps};
+use crate::learn::replay::log::{Record, Steps};
+use crate::learn::replay::writer::LogWriter;
 use crate::learn::replay::{Episode, EpisodeBuilder, Frames, Replay};
 use crate::spec::{ObsSpec, RawObs};
 use crate::stats::Stats;
@@ -16,7 +17,7 @@ pub struct Recorder {
     max_steps: usize,
     /// Names the episode's records in the replay log.
     key: u64,
-    /// Steps already written to the log as parts.
+    /// Steps already handed to the log as parts.
     flushed: usize,
 }
 
@@ -96,15 +97,15 @@ pub fn frames(obs: RawObs) -> Frames {
 pub struct Store {
     pub replay: Arc<Mutex<Replay>>,
     pub stats: Arc<Stats>,
-    pub log: Option<Arc<Mutex<ReplayLog>>>,
+    pub log: Option<Arc<LogWriter>>,
 }
 
 impl Store {
     pub fn add(&self, done: Finished) {
         // The end record copies what no part holds: only with a log to write it to.
-        if self.log.is_some() {
+        if let Some(log) = &self.log {
             let ep = &done.episode;
-            self.write(&Record::End {
+            log.send(Record::End {
                 key: done.key,
                 ingested: self.steps_ingested(),
                 steps: ep.steps_from(done.flushed),
@@ -121,16 +122,8 @@ impl Store {
 
     /// An open episode's steps since its last part.
     pub fn add_part(&self, key: u64, steps: Steps) {
-        self.write(&Record::Part { key, ingested: self.steps_ingested(), steps });
-    }
-
-    /// A failed write loses only this record: it is reported and acting goes on.
-    fn write(&self, record: &Record) {
-        let Some(log) = &self.log else { return };
-        if let Err(e) = log.lock().expect("replay log lock").append(record) {
-            let msg = format!("{e:#}");
-            tracing::error!("replay log: {msg}");
-            *self.stats.replay_log_error.lock().expect("stats lock") = msg;
+        if let Some(log) = &self.log {
+            log.send(Record::Part { key, ingested: self.steps_ingested(), steps });
         }
     }
 

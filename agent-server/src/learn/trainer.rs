@@ -183,7 +183,17 @@ impl Shared {
             .as_ref()
             .ok_or_else(|| Error::precondition("this server was started without --checkpoint-dir: nowhere to save"))?;
         run.counters = self.stats.counters(self.publication.version());
-        let path = run.save(A::NAME, dir, &self.cfg).map_err(|e| Error::Internal(format!("{e:#}")))?;
+        let saved = run.save(A::NAME, dir, &self.cfg);
+        let mut error = self.stats.checkpoint_error.lock().expect("stats lock");
+        let path = match saved {
+            Ok(path) => path,
+            Err(e) => {
+                *error = format!("{e:#}");
+                tracing::error!("checkpoint failed (the last good one stays; training goes on): {}", *error);
+                return Err(Error::Internal(error.clone()));
+            }
+        };
+        error.clear();
         let steps = run.counters.gradient_steps;
         tracing::info!("checkpoint {} at gradient step {steps}", path.display());
         Ok((path, steps))
@@ -315,7 +325,8 @@ fn run<A: Agent>(sh: &Shared, resumed: Option<Run<A::Learner>>, rx: Receiver<Req
             sh.publish(r);
         }
         if t.checkpoint_every > 0 && steps.is_multiple_of(t.checkpoint_every) && sh.checkpoint_dir.is_some() {
-            sh.save::<A>(r).map_err(|e| anyhow::anyhow!("periodic checkpoint: {e}"))?;
+            // A full disk or a read-only folder: reported by save; the next one tries again.
+            let _ = sh.save::<A>(r);
         }
     }
     if let (Some(r), Some(_)) = (run.as_mut(), sh.checkpoint_dir.as_ref()) {

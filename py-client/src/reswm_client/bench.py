@@ -316,9 +316,25 @@ def soak(minutes: float, clients: int = 4, capacity: int = 20_000) -> None:
             t.join()
 
 
+def frames(env_id: str, steps: int, out: str) -> None:
+    """Writes ``steps`` rendered 64x64x3 frames of ``env_id`` under random actions, raw and
+    one after another, for ``bench-replay --frames`` (how well real frames compress)."""
+    from reswm_envs import make_env
+
+    env = make_env(env_id, obs_type="pixels")
+    with open(out, "wb") as f:
+        obs, _ = env.reset(seed=0)
+        for _ in range(steps):
+            f.write(np.ascontiguousarray(obs, dtype=np.uint8).tobytes())
+            obs, _, terminated, truncated, _ = env.step(env.action_space.sample())
+            if terminated or truncated:
+                obs, _ = env.reset()
+    print(f"{steps} frames of {env_id} ({obs.shape}) in {out}")
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("what", choices=["latency", "throughput", "client-loop", "env-ranges", "soak", "all"])
+    parser.add_argument("what", choices=["latency", "throughput", "client-loop", "env-ranges", "soak", "frames", "all"])
     parser.add_argument("--preset", default="cpu")
     parser.add_argument("--calls", type=int, default=1000, help="timed Acts per latency row")
     parser.add_argument("--repeat", type=int, default=1, help="latency: fresh servers to take the median over")
@@ -328,6 +344,8 @@ def main(argv=None) -> None:
     parser.add_argument("--loop-steps", type=int, default=1000)
     parser.add_argument("--range-steps", type=int, default=3000, help="env-ranges: agent steps per env")
     parser.add_argument("--minutes", type=float, default=30, help="soak: how long")
+    parser.add_argument("--env", default="dmc/cartpole-swingup", help="frames: whose frames")
+    parser.add_argument("--out", default="/tmp/reswm-frames.u8", help="frames: where they go")
     a = parser.parse_args(argv)
     if a.what in ("latency", "all"):
         latency(a.preset, a.calls, a.repeat, a.set, a.replay_log)
@@ -339,6 +357,8 @@ def main(argv=None) -> None:
         env_ranges(a.range_steps)
     if a.what == "soak":
         soak(a.minutes)
+    if a.what == "frames":
+        frames(a.env, a.range_steps, a.out)
 
 
 if __name__ == "__main__":

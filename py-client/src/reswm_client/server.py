@@ -21,17 +21,18 @@ def default_binary() -> pathlib.Path:
 
 class LocalServer:
     """An agent-server on a free loopback port (or ``addr``), stopped with SIGTERM.
+    ``launcher`` goes before the command, for one that execs it (``nsenter``, ``taskset``).
 
         with LocalServer(preset="tiny") as server:
             client = AgentClient(server.address)
     """
 
     def __init__(self, preset: str = "cpu", args: tuple[str, ...] = (), binary=None, log_path=None,
-                 addr: str = "127.0.0.1:0"):
+                 addr: str = "127.0.0.1:0", launcher: tuple[str, ...] = ()):
         self.binary = pathlib.Path(binary) if binary else default_binary()
         if not self.binary.exists():
             raise FileNotFoundError(f"{self.binary} does not exist: run docker-less-scripts/setup.sh")
-        self.cmd = [str(self.binary), "--addr", addr, "--preset", preset, *args]
+        self.cmd = [*launcher, str(self.binary), "--addr", addr, "--preset", preset, *args]
         self.log_path = log_path
         self.log: list[str] = []
         self.address: str | None = None

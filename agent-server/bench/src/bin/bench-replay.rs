@@ -2,6 +2,7 @@
 //! resident memory grows) and sequence-sampling throughput.
 //!
 //!   cargo run --release -p reswm-bench --bin bench-replay -- [--steps 20000] [--episode 500]
+//!       [--frames FILE]   (raw 64x64x3 uint8 frames of a real env for the replay log rows)
 use std::time::Instant;
 
 use agent_server::learn::replay::{assemble, EpisodeBuilder, Frames, Replay};
@@ -28,6 +29,13 @@ struct Args {
     /// Folder the log is written in (removed after).
     #[arg(long, default_value = "/tmp/reswm-bench-replay-log")]
     log_dir: std::path::PathBuf,
+    /// Frames for the log rows: raw 64x64x3 uint8 frames, one after another (as
+    /// `python -m reswm_client.bench frames` writes them); random bytes without.
+    #[arg(long)]
+    frames: Option<std::path::PathBuf>,
+    /// zstd levels the log rows are measured at (0: raw).
+    #[arg(long, value_delimiter = ',', default_value = "0,1,3")]
+    zstd_levels: Vec<i32>,
 }
 
 fn rss() -> u64 {
@@ -36,7 +44,7 @@ fn rss() -> u64 {
 
 fn main() -> anyhow::Result<()> {
     agent_server::keep_freed_memory();
-    let Args { steps, episode: ep_len, log_steps, log_dir } = Args::parse();
+    let Args { steps, episode: ep_len, log_steps, log_dir, frames: frames_file, zstd_levels } = Args::parse();
     let obs = ObsSpec::Pixels { height: 64, width: 64, channels: 3 };
     let a = 6; // cheetah's action dimension: the largest of the cheap dm-control tasks
     let spec = EnvSpec { obs: obs.clone(), action: ActionSpace::Box { low: vec![-1.0; a], high: vec![1.0; a] } };
@@ -93,17 +101,30 @@ fn main() -> anyhow::Result<()> {
         );
     }
     if log_steps > 0 {
-        log(&log_dir, log_steps, ep_len, &frames)?;
+        let (source, frames) = match &frames_file {
+            Some(path) => {
+                let bytes = std::fs::read(path)?;
+                anyhow::ensure!(bytes.len() >= frame_bytes, "{} holds no whole 64x64x3 frame", path.display());
+                let real: Vec<Frames> = bytes.chunks_exact(frame_bytes).map(|c| Frames::U8(c.to_vec())).collect();
+                (format!("{} frames of {}", real.len(), path.display()), real)
+            }
+            None => ("random bytes: incompressible".to_string(), frames),
+        };
+        println!("\n| replay log on disk, {log_steps} steps of 64x64x3 ({source}), parts of 100 steps | zstd level | bytes on disk / step | write MB/s of frames (steps/s) | reload at start, s |");
+        println!("|---|---:|---:|---:|---:|");
+        for level in zstd_levels {
+            log(&log_dir, log_steps, ep_len, &frames, level)?;
+        }
     }
     Ok(())
 }
 
 /// The replay log: bytes on disk per step, write throughput, and the time a start takes
 /// to reload what it wrote.
-fn log(dir: &std::path::Path, steps: usize, ep_len: usize, frames: &[Frames]) -> anyhow::Result<()> {
+fn log(dir: &std::path::Path, steps: usize, ep_len: usize, frames: &[Frames], level: i32) -> anyhow::Result<()> {
     use agent_server::learn::replay::log::{Record, ReplayLog, Steps};
     let _ = std::fs::remove_dir_all(dir);
-    let (mut log, _) = ReplayLog::open(dir, steps as u64)?;
+    let (mut log, _) = ReplayLog::open(dir, steps as u64, level)?;
     let part = 100.min(ep_len);
     let (mut written, mut key) = (0usize, 0u64);
     let start = Instant::now();
@@ -142,18 +163,17 @@ fn log(dir: &std::path::Path, steps: usize, ep_len: usize, frames: &[Frames]) ->
     drop(log);
     let disk: u64 = std::fs::read_dir(dir)?.filter_map(|e| e.ok()?.metadata().ok()).map(|m| m.len()).sum();
     let start = Instant::now();
-    let (_, loaded) = ReplayLog::open(dir, steps as u64)?;
+    let (_, loaded) = ReplayLog::open(dir, steps as u64, level)?;
     let reload_s = start.elapsed().as_secs_f64();
     let reloaded: usize = loaded.episodes.iter().map(|e| e.len()).sum();
-    println!("\n| replay log on disk, {written} steps of 64x64x3 (random bytes: incompressible), parts of {part} steps | value |");
-    println!("|---|---:|");
-    println!("| bytes on disk per step | {:.0} |", disk as f64 / written as f64);
+    anyhow::ensure!(reloaded == written, "{reloaded} of {written} steps came back");
+    let frame_bytes = frames[0].len();
     println!(
-        "| write throughput, MB/s (steps/s) | {:.0} ({:.0}) |",
-        disk as f64 / write_s / 1e6,
+        "| {written} steps | {level} | {:.0} | {:.0} ({:.0}) | {reload_s:.2} |",
+        disk as f64 / written as f64,
+        (written * frame_bytes) as f64 / write_s / 1e6,
         written as f64 / write_s
     );
-    println!("| reload at start: s ({reloaded} steps back) | {reload_s:.2} |");
     std::fs::remove_dir_all(dir)?;
     Ok(())
 }

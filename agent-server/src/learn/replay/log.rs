@@ -1,8 +1,16 @@
 //! Replay on disk: every stored episode, and every `replay.flush_every` steps of an
 //! episode still open, appended to segment files (`seg-<n>.log`, one new segment per
-//! start, rolled at 64 MiB). Each record is framed by its length and a CRC32 of its
-//! payload, so a torn write at a file's end (a `kill -9`, a full disk) is detected and
-//! dropped, never loaded as data.
+//! start, rolled at 64 MiB). Each record is framed by a marker, its length and a CRC32 of
+//! its payload, so a torn write at a file's end (a `kill -9`, a full disk) is detected and
+//! dropped, never loaded as data, and reading resumes at the next marker after a corrupt
+//! record in a file's middle.
+//!
+//! uint8 frames are compressed with zstd (`replay.zstd_level`, 0: raw): rendered frames
+//! have large flat regions, and the log would otherwise be as large as replay in memory.
+//!
+//! A write that fails (a full disk, a read-only folder) is cut back off the file, so that
+//! the next record follows the last whole one; where even that fails, the next write
+//! opens a new segment.
 //!
 //! An open episode is written in parts (its steps since the last part) under a key; its
 //! end record carries the rest, its final observation and its length. Reloading joins the
@@ -13,7 +21,7 @@
 //! folder holds at most the capacity plus one segment.
 use std::collections::{HashMap, VecDeque};
 use std::fs::{File, OpenOptions};
-use std::io::{BufWriter, Read, Write};
+use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
@@ -24,6 +32,10 @@ use super::{Episode, Frames};
 const SEGMENT_BYTES: u64 = 64 << 20;
 /// No record is larger (a 10 000-step 256x256x3 episode is under 2 GiB).
 const MAX_RECORD: u32 = 1 << 31;
+/// Starts every record: where reading resumes after a corrupt one.
+const MARKER: [u8; 4] = *b"RWL1";
+/// Marker, length, checksum.
+const HEADER: usize = 12;
 
 /// Steps `first..first + n` of one episode: `o_t`, `a_t`, `u_t` and `r_t` of each.
 #[derive(Debug, Clone, PartialEq)]
@@ -71,12 +83,15 @@ pub enum Record {
 /// The append side, owned by the acting thread.
 pub struct ReplayLog {
     dir: PathBuf,
-    file: BufWriter<File>,
+    /// The segment being appended to; none after a fault left it unusable.
+    file: Option<File>,
     segment: u64,
+    /// Bytes of whole records in `file`.
     written: u64,
     /// Segments on disk, oldest first, with the transitions their records hold.
     segments: VecDeque<(u64, u64)>,
     capacity: u64,
+    zstd_level: i32,
 }
 
 /// What reloading found.
@@ -85,52 +100,83 @@ pub struct Loaded {
     pub episodes: Vec<Episode>,
     /// The largest env-step count any record was written at.
     pub ingested: u64,
-    /// What was dropped, and why (a torn tail, a corrupt record).
+    /// What was dropped, and why (a torn tail, a corrupt record, an unreadable segment).
     pub dropped: Vec<String>,
+    /// Why no segment could be opened for appending (a read-only folder); appends try again.
+    pub write_error: Option<String>,
 }
 
 impl ReplayLog {
-    /// Reads `dir`'s segments, then opens a new segment for appending.
-    pub fn open(dir: &Path, capacity: u64) -> Result<(ReplayLog, Loaded)> {
-        std::fs::create_dir_all(dir).with_context(|| format!("creating the replay folder {}", dir.display()))?;
-        let mut numbers = segment_numbers(dir)?;
-        numbers.sort_unstable();
+    /// Reads `dir`'s segments, then opens a new segment for appending. Fails only where
+    /// the folder cannot be listed; a segment that cannot be read, or a folder that cannot
+    /// be written to, is reported in [`Loaded`] and the rest goes on.
+    pub fn open(dir: &Path, capacity: u64, zstd_level: i32) -> Result<(ReplayLog, Loaded)> {
+        let created =
+            std::fs::create_dir_all(dir).with_context(|| format!("creating the replay folder {}", dir.display()));
         let mut assembler = Assembler::default();
         let mut segments = VecDeque::new();
+        let mut numbers = match created {
+            Ok(()) => segment_numbers(dir)?,
+            Err(_) if !dir.exists() => vec![],
+            Err(e) => return Err(e),
+        };
+        numbers.sort_unstable();
         for &n in &numbers {
-            let path = segment_path(dir, n);
-            let steps = read_segment(&path, &mut assembler)?;
-            segments.push_back((n, steps));
+            match read_segment(&segment_path(dir, n), &mut assembler) {
+                Ok(steps) => segments.push_back((n, steps)),
+                Err(e) => assembler.dropped.push(format!("{e:#}")),
+            }
         }
-        let loaded = assembler.finish();
-        let segment = numbers.last().map_or(1, |n| n + 1);
-        let file = create(dir, segment)?;
-        segments.push_back((segment, 0));
-        Ok((ReplayLog { dir: dir.to_path_buf(), file, segment, written: 0, segments, capacity }, loaded))
+        let mut loaded = assembler.finish();
+        let segment = numbers.last().copied().unwrap_or(0);
+        let mut log =
+            ReplayLog { dir: dir.to_path_buf(), file: None, segment, written: 0, segments, capacity, zstd_level };
+        loaded.write_error = log.roll().err().map(|e| format!("{e:#}"));
+        Ok((log, loaded))
     }
 
     /// Appends one record; the bytes reach the OS before this returns (a `kill -9` of
     /// the server loses nothing written; a power loss may lose the page cache's tail).
     pub fn append(&mut self, record: &Record) -> Result<()> {
-        let payload = encode(record);
-        let crc = crc32fast::hash(&payload);
-        self.file.write_all(&(payload.len() as u32).to_le_bytes())?;
-        self.file.write_all(&crc.to_le_bytes())?;
-        self.file.write_all(&payload)?;
-        self.file.flush().context("writing the replay log")?;
-        self.written += 8 + payload.len() as u64;
+        let framed = framed(&encode(record, self.zstd_level)?);
+        if self.file.is_none() {
+            self.roll()?;
+        }
+        let file = self.file.as_mut().expect("rolled");
+        if let Err(e) = file.write_all(&framed) {
+            // O_APPEND: once cut back, the next record goes where this one began.
+            if file.set_len(self.written).is_err() {
+                self.file = None;
+            }
+            return Err(e).context(format!("writing to {}", segment_path(&self.dir, self.segment).display()));
+        }
+        self.written += framed.len() as u64;
         let steps = match record {
             Record::Part { steps, .. } | Record::End { steps, .. } => steps.rewards.len() as u64,
         };
         self.segments.back_mut().expect("the open segment").1 += steps;
         if self.written >= SEGMENT_BYTES {
-            self.segment += 1;
-            self.file = create(&self.dir, self.segment)?;
-            self.written = 0;
-            self.segments.push_back((self.segment, 0));
+            self.file = None;
         }
         self.evict();
         Ok(())
+    }
+
+    /// Opens the next segment for appending (one no file has yet).
+    fn roll(&mut self) -> Result<()> {
+        let mut n = self.segment + 1;
+        loop {
+            let path = segment_path(&self.dir, n);
+            match OpenOptions::new().create_new(true).append(true).open(&path) {
+                Ok(file) => {
+                    (self.file, self.segment, self.written) = (Some(file), n, 0);
+                    self.segments.push_back((n, 0));
+                    return Ok(());
+                }
+                Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => n += 1,
+                Err(e) => return Err(e).with_context(|| format!("creating {}", path.display())),
+            }
+        }
     }
 
     /// Deletes the oldest segments while the newer ones alone hold the capacity.
@@ -162,61 +208,79 @@ fn segment_numbers(dir: &Path) -> Result<Vec<u64>> {
     Ok(out)
 }
 
-fn create(dir: &Path, n: u64) -> Result<BufWriter<File>> {
-    let path = segment_path(dir, n);
-    let file = OpenOptions::new().create_new(true).append(true).open(&path);
-    Ok(BufWriter::with_capacity(1 << 20, file.with_context(|| format!("creating {}", path.display()))?))
+/// `payload` with its marker, length and checksum before it.
+fn framed(payload: &[u8]) -> Vec<u8> {
+    let mut out = Vec::with_capacity(HEADER + payload.len());
+    out.extend_from_slice(&MARKER);
+    out.extend_from_slice(&(payload.len() as u32).to_le_bytes());
+    out.extend_from_slice(&crc32fast::hash(payload).to_le_bytes());
+    out.extend_from_slice(payload);
+    out
 }
 
-/// Feeds a segment's good records to `assembler`; stops at the first torn or corrupt one
-/// (reported, and cut off the file so that nothing reads it again). Returns the
-/// transitions its good records hold.
+/// Feeds a segment's good records to `assembler`. A bad record (torn, corrupt) is
+/// reported and skipped up to the next good one; one at the file's end (a torn last
+/// write) is also cut off the file, so that a later start does not report it again.
+/// Returns the transitions its good records hold.
 fn read_segment(path: &Path, assembler: &mut Assembler) -> Result<u64> {
     let meta = std::fs::metadata(path).with_context(|| format!("reading {}", path.display()))?;
     if !meta.is_file() {
         bail!("{} is not a regular file", path.display());
     }
     let mut bytes = Vec::with_capacity(meta.len() as usize);
-    File::open(path)?.read_to_end(&mut bytes).with_context(|| format!("reading {}", path.display()))?;
+    File::open(path)
+        .and_then(|mut f| f.read_to_end(&mut bytes))
+        .with_context(|| format!("reading {}", path.display()))?;
+    let name = path.file_name().unwrap_or_default().to_string_lossy();
     let (mut at, mut steps) = (0usize, 0u64);
     while at < bytes.len() {
-        let why = match frame(&bytes[at..]) {
-            Ok((payload, size)) => match decode(payload) {
-                Ok(record) => {
-                    steps += assembler.add(record);
-                    at += size;
-                    continue;
-                }
-                Err(e) => format!("a record that does not decode ({e:#})"),
-            },
+        let why = match record_at(&bytes[at..]) {
+            Ok((record, size)) => {
+                steps += assembler.add(record);
+                at += size;
+                continue;
+            }
             Err(why) => why,
         };
-        let name = path.file_name().unwrap_or_default().to_string_lossy();
-        assembler.dropped.push(format!("{name}: dropped {} bytes from offset {at}: {why}", bytes.len() - at));
-        // Cut it off, so that a later start does not report it again.
-        if let Ok(f) = OpenOptions::new().write(true).open(path) {
-            let _ = f.set_len(at as u64);
-        }
-        break;
+        let next = (at + 1..bytes.len()).find(|&i| bytes[i..].starts_with(&MARKER) && record_at(&bytes[i..]).is_ok());
+        let Some(next) = next else {
+            assembler.dropped.push(format!("{name}: dropped {} bytes from offset {at}: {why}", bytes.len() - at));
+            if let Ok(f) = OpenOptions::new().write(true).open(path) {
+                let _ = f.set_len(at as u64);
+            }
+            break;
+        };
+        assembler.dropped.push(format!("{name}: skipped {} bytes at offset {at}: {why}", next - at));
+        at = next;
     }
     Ok(steps)
 }
 
+/// The whole record at the start of `bytes`, and its size with its frame.
+fn record_at(bytes: &[u8]) -> Result<(Record, usize), String> {
+    let (payload, size) = frame(bytes)?;
+    let record = decode(payload).map_err(|e| format!("a record that does not decode ({e:#})"))?;
+    Ok((record, size))
+}
+
 /// One framed record at the start of `bytes`: its payload and its size with the frame.
 fn frame(bytes: &[u8]) -> Result<(&[u8], usize), String> {
-    if bytes.len() < 8 {
+    if bytes.len() < HEADER {
         return Err("a torn record header".into());
     }
-    let len = u32::from_le_bytes(bytes[0..4].try_into().expect("4 bytes"));
-    let crc = u32::from_le_bytes(bytes[4..8].try_into().expect("4 bytes"));
-    if len > MAX_RECORD || 8 + len as usize > bytes.len() {
-        return Err(format!("a torn record ({len} bytes announced, {} there)", bytes.len() - 8));
+    if bytes[0..4] != MARKER {
+        return Err("no record marker".into());
     }
-    let payload = &bytes[8..8 + len as usize];
+    let len = u32::from_le_bytes(bytes[4..8].try_into().expect("4 bytes"));
+    let crc = u32::from_le_bytes(bytes[8..12].try_into().expect("4 bytes"));
+    if len > MAX_RECORD || HEADER + len as usize > bytes.len() {
+        return Err(format!("a torn record ({len} bytes announced, {} there)", bytes.len() - HEADER));
+    }
+    let payload = &bytes[HEADER..HEADER + len as usize];
     if crc32fast::hash(payload) != crc {
         return Err("a record whose checksum does not match".into());
     }
-    Ok((payload, 8 + len as usize))
+    Ok((payload, HEADER + len as usize))
 }
 
 /// Joins parts into episodes.
@@ -285,7 +349,7 @@ impl Assembler {
                 self.episodes.push(ep);
             }
         }
-        Loaded { episodes: self.episodes, ingested: self.ingested, dropped: self.dropped }
+        Loaded { episodes: self.episodes, ingested: self.ingested, dropped: self.dropped, write_error: None }
     }
 }
 
@@ -314,7 +378,7 @@ pub fn frames_slice(frames: &Frames, from: usize, to: usize) -> Frames {
     }
 }
 
-fn encode(record: &Record) -> Vec<u8> {
+fn encode(record: &Record, zstd_level: i32) -> Result<Vec<u8>> {
     let mut out = Vec::new();
     let (kind, key, ingested, steps) = match record {
         Record::Part { key, ingested, steps } => (1u8, key, ingested, steps),
@@ -324,31 +388,44 @@ fn encode(record: &Record) -> Vec<u8> {
     out.extend_from_slice(&key.to_le_bytes());
     out.extend_from_slice(&ingested.to_le_bytes());
     out.extend_from_slice(&steps.first.to_le_bytes());
-    put_frames(&mut out, &steps.obs);
+    put_frames(&mut out, &steps.obs, zstd_level)?;
     for v in [&steps.actions, &steps.inputs, &steps.rewards] {
         put_floats(&mut out, v);
     }
     if let Record::End { len, last, terminated, truncated, .. } = record {
         out.extend_from_slice(&len.to_le_bytes());
-        put_frames(&mut out, last);
+        put_frames(&mut out, last, zstd_level)?;
         out.push(*terminated as u8);
         out.push(*truncated as u8);
     }
-    out
+    Ok(out)
 }
 
-fn put_frames(out: &mut Vec<u8>, frames: &Frames) {
+/// Kinds of frames in a record.
+const RAW_U8: u8 = 0;
+const F32: u8 = 1;
+const ZSTD_U8: u8 = 2;
+
+fn put_frames(out: &mut Vec<u8>, frames: &Frames, zstd_level: i32) -> Result<()> {
     match frames {
+        Frames::U8(v) if zstd_level > 0 && !v.is_empty() => {
+            let packed = zstd::bulk::compress(v, zstd_level).context("compressing frames")?;
+            out.push(ZSTD_U8);
+            out.extend_from_slice(&(v.len() as u32).to_le_bytes());
+            out.extend_from_slice(&(packed.len() as u32).to_le_bytes());
+            out.extend_from_slice(&packed);
+        }
         Frames::U8(v) => {
-            out.push(0);
+            out.push(RAW_U8);
             out.extend_from_slice(&(v.len() as u32).to_le_bytes());
             out.extend_from_slice(v);
         }
         Frames::F32(v) => {
-            out.push(1);
+            out.push(F32);
             put_floats(out, v);
         }
     }
+    Ok(())
 }
 
 fn put_floats(out: &mut Vec<u8>, v: &[f32]) {
@@ -385,11 +462,22 @@ impl Reader<'_> {
     }
     fn frames(&mut self) -> Result<Frames> {
         match self.u8()? {
-            0 => {
+            RAW_U8 => {
                 let n = self.u32()? as usize;
                 Ok(Frames::U8(self.take(n)?.to_vec()))
             }
-            1 => Ok(Frames::F32(self.floats()?)),
+            F32 => Ok(Frames::F32(self.floats()?)),
+            ZSTD_U8 => {
+                let (n, packed) = (self.u32()? as usize, self.u32()? as usize);
+                if n > MAX_RECORD as usize {
+                    bail!("{n} frame bytes announced");
+                }
+                let v = zstd::bulk::decompress(self.take(packed)?, n).context("decompressing frames")?;
+                if v.len() != n {
+                    bail!("{} frame bytes decompressed, {n} announced", v.len());
+                }
+                Ok(Frames::U8(v))
+            }
             k => bail!("unknown frame kind {k}"),
         }
     }
@@ -463,7 +551,7 @@ mod tests {
     #[test]
     fn parts_and_ends_come_back_as_the_episodes_they_were() {
         let d = dir("roundtrip");
-        let (mut log, loaded) = ReplayLog::open(&d, 1_000_000).unwrap();
+        let (mut log, loaded) = ReplayLog::open(&d, 1_000_000, 1).unwrap();
         assert!(loaded.episodes.is_empty());
         // Episode 1 in two parts and an end; episode 2 whole; episode 3 left open (its
         // server dies); episode 4 closed mid-way: its end keeps 4 of the 6 steps parts hold.
@@ -484,7 +572,7 @@ mod tests {
         })
         .unwrap();
         drop(log);
-        let (_, loaded) = ReplayLog::open(&d, 1_000_000).unwrap();
+        let (_, loaded) = ReplayLog::open(&d, 1_000_000, 1).unwrap();
         assert_eq!(loaded.ingested, 21);
         assert!(loaded.dropped.is_empty(), "{:?}", loaded.dropped);
         let lens: Vec<usize> = loaded.episodes.iter().map(Episode::len).collect();
@@ -502,7 +590,7 @@ mod tests {
     #[test]
     fn a_torn_tail_and_a_corrupt_record_are_dropped_and_reported() {
         let d = dir("torn");
-        let (mut log, _) = ReplayLog::open(&d, 1_000_000).unwrap();
+        let (mut log, _) = ReplayLog::open(&d, 1_000_000, 1).unwrap();
         log.append(&end(1, 0, 3, 3)).unwrap();
         log.append(&end(2, 0, 5, 5)).unwrap();
         drop(log);
@@ -510,21 +598,84 @@ mod tests {
         let whole = std::fs::read(&seg).unwrap();
         // A write torn halfway through the second record.
         std::fs::write(&seg, &whole[..whole.len() - 7]).unwrap();
-        let (log, loaded) = ReplayLog::open(&d, 1_000_000).unwrap();
+        let (log, loaded) = ReplayLog::open(&d, 1_000_000, 1).unwrap();
         drop(log);
         assert_eq!(loaded.episodes.len(), 1);
         assert!(loaded.dropped[0].contains("torn record"), "{:?}", loaded.dropped);
         // The torn bytes were cut off: a second start finds nothing to report.
-        let (_, again) = ReplayLog::open(&d, 1_000_000).unwrap();
+        let (_, again) = ReplayLog::open(&d, 1_000_000, 1).unwrap();
         assert!(again.dropped.is_empty() && again.episodes.len() == 1);
         // One flipped bit in a payload: its checksum fails; the record is not loaded.
         let mut bytes = std::fs::read(&seg).unwrap();
         bytes[20] ^= 1;
         std::fs::write(&seg, &bytes).unwrap();
-        let (_, flipped) = ReplayLog::open(&d, 1_000_000).unwrap();
+        let (_, flipped) = ReplayLog::open(&d, 1_000_000, 1).unwrap();
         assert!(flipped.episodes.is_empty());
         assert!(flipped.dropped[0].contains("checksum"), "{:?}", flipped.dropped);
         std::fs::remove_dir_all(&d).unwrap();
+    }
+
+    #[test]
+    fn a_corrupt_record_in_a_files_middle_costs_only_that_record() {
+        let d = dir("middle");
+        let (mut log, _) = ReplayLog::open(&d, 1_000_000, 1).unwrap();
+        for k in 1..=3 {
+            log.append(&end(k, 0, 4, 4)).unwrap();
+        }
+        drop(log);
+        let seg = segment_path(&d, 1);
+        let mut bytes = std::fs::read(&seg).unwrap();
+        let size = bytes.len() / 3;
+        bytes[size + HEADER + 5] ^= 0x10;
+        std::fs::write(&seg, &bytes).unwrap();
+        let (_, loaded) = ReplayLog::open(&d, 1_000_000, 1).unwrap();
+        let keys: Vec<f32> = loaded.episodes.iter().map(|e| e.rewards.len() as f32).collect();
+        assert_eq!(keys.len(), 2, "{:?}", loaded.dropped);
+        assert_eq!(loaded.dropped.len(), 1);
+        assert!(loaded.dropped[0].contains(&format!("skipped {size} bytes at offset {size}")), "{:?}", loaded.dropped);
+        // Not a torn tail: the file keeps its good records after the bad one.
+        assert_eq!(std::fs::read(&seg).unwrap().len(), bytes.len());
+        std::fs::remove_dir_all(&d).unwrap();
+    }
+
+    #[test]
+    fn a_failed_write_is_reported_and_the_next_one_lands_after_the_last_whole_record() {
+        let d = dir("fault");
+        let (mut log, _) = ReplayLog::open(&d, 1_000_000, 1).unwrap();
+        log.append(&end(1, 0, 3, 3)).unwrap();
+        // A device that is always full, and cannot be cut back either: the next write
+        // opens a new segment.
+        log.file = Some(OpenOptions::new().append(true).open("/dev/full").unwrap());
+        let err = log.append(&end(2, 0, 3, 3)).unwrap_err();
+        assert!(format!("{err:#}").contains("No space left on device"), "{err:#}");
+        log.append(&end(3, 0, 5, 5)).unwrap();
+        drop(log);
+        let (_, loaded) = ReplayLog::open(&d, 1_000_000, 1).unwrap();
+        let lens: Vec<usize> = loaded.episodes.iter().map(Episode::len).collect();
+        assert_eq!(lens, vec![3, 5]);
+        assert!(loaded.dropped.is_empty(), "{:?}", loaded.dropped);
+        std::fs::remove_dir_all(&d).unwrap();
+    }
+
+    #[test]
+    fn uint8_frames_come_back_as_they_were_raw_or_compressed() {
+        // Flat regions, as rendered frames have, and noise.
+        let frames: Vec<u8> =
+            (0..4 * 1000).map(|i: u32| if i % 1000 < 800 { 7 } else { (i * 37 % 251) as u8 }).collect();
+        let steps = Steps {
+            first: 0,
+            obs: Frames::U8(frames),
+            actions: vec![0.5; 4],
+            inputs: vec![0.5; 4],
+            rewards: vec![1.0; 4],
+        };
+        let last = Frames::U8(vec![9; 1000]);
+        let record = Record::End { key: 1, ingested: 4, steps, len: 4, last, terminated: true, truncated: false };
+        let raw = encode(&record, 0).unwrap();
+        let packed = encode(&record, 1).unwrap();
+        assert!(packed.len() * 3 < raw.len(), "{} vs {}", packed.len(), raw.len());
+        assert_eq!(decode(&raw).unwrap(), record);
+        assert_eq!(decode(&packed).unwrap(), record);
     }
 
     #[test]
@@ -532,10 +683,10 @@ mod tests {
         let d = dir("evict");
         // Each start opens a new segment: four starts, 10 steps each, capacity 25.
         for k in 0..4 {
-            let (mut log, _) = ReplayLog::open(&d, 25).unwrap();
+            let (mut log, _) = ReplayLog::open(&d, 25, 1).unwrap();
             log.append(&end(k, 0, 10, 10)).unwrap();
         }
-        let (_, loaded) = ReplayLog::open(&d, 25).unwrap();
+        let (_, loaded) = ReplayLog::open(&d, 25, 1).unwrap();
         let mut left = segment_numbers(&d).unwrap();
         left.sort_unstable();
         // Segments 2-4 hold 30 >= 25 steps, so segment 1 went; 5 is the new, empty one.
