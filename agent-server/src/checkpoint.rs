@@ -234,6 +234,13 @@ impl Saved {
         if self.meta.agent != agent {
             bail!("the checkpoint is of agent {:?} and this server runs {agent:?}", self.meta.agent);
         }
+        if self.config.sac != cfg.sac && cfg.agent != crate::config::AgentKind::Dreamer {
+            bail!(
+                "the checkpoint's sac config differs from this server's:\n  checkpoint: {:?}\n  server:     {:?}",
+                self.config.sac,
+                cfg.sac
+            );
+        }
         check_compatible(&self.config.model, &cfg.model)
     }
 

@@ -24,10 +24,148 @@ pub struct Config {
     pub preset: String,
     pub seed: u64,
     pub device: String,
+    /// Which agent the server holds (absent from older configs: dreamer).
+    #[serde(default)]
+    pub agent: AgentKind,
     pub model: ModelConfig,
     pub train: TrainConfig,
     pub replay: ReplayConfig,
     pub act: ActConfig,
+    /// The model-free plug-in agents' settings (sac, rad, deepmdp).
+    #[serde(default)]
+    pub sac: SacConfig,
+}
+
+/// The agent families, and the model-free baselines the paper plugs ResWM into.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum AgentKind {
+    /// The ResWM world model with a Dreamer-style actor-critic.
+    #[default]
+    Dreamer,
+    /// Pixel SAC (SAC-AE's encoder, trained through the critic).
+    Sac,
+    /// SAC with RAD's random crop.
+    Rad,
+    /// SAC with DeepMDP's latent reward and transition losses on the encoder.
+    Deepmdp,
+}
+
+impl AgentKind {
+    pub fn name(self) -> &'static str {
+        match self {
+            AgentKind::Dreamer => "dreamer",
+            AgentKind::Sac => "sac",
+            AgentKind::Rad => "rad",
+            AgentKind::Deepmdp => "deepmdp",
+        }
+    }
+}
+
+/// Pixel SAC as SAC-AE and RAD run it, and the parts of ResWM it can take. Each ResWM
+/// part is a switch; unset, it follows `model.variant` (README, The plug-in agents).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SacConfig {
+    /// Frames stacked into one observation.
+    pub frame_stack: usize,
+    /// Side of the square the encoder sees; larger frames are cropped to it (rad: at a
+    /// random place in training, at the centre in acting; otherwise at the centre).
+    pub crop: i64,
+    pub batch_size: usize,
+    /// Gradient steps per env step (after prefill); RAD and SAC-AE take one.
+    pub updates_per_step: f64,
+    pub conv_layers: i64,
+    pub filters: i64,
+    pub feature_dim: i64,
+    pub hidden: i64,
+    pub hidden_layers: i64,
+    pub lr: f64,
+    pub alpha_lr: f64,
+    /// Adam's β1 for the temperature (SAC-AE and RAD use 0.5).
+    pub alpha_beta1: f64,
+    pub init_temperature: f64,
+    pub gamma: f64,
+    pub critic_tau: f64,
+    pub encoder_tau: f64,
+    pub actor_update_every: u64,
+    pub target_update_every: u64,
+    pub log_std_min: f64,
+    pub log_std_max: f64,
+    /// Weight of the latent transition and reward losses (deepmdp, and ResWM's latent model).
+    pub latent_weight: f64,
+    /// ResWM parts, unset: from `model.variant`.
+    pub residual: Option<bool>,
+    pub prev_action_input: Option<bool>,
+    pub odl: Option<bool>,
+    pub residual_reg: Option<bool>,
+    pub latent_model: Option<bool>,
+}
+
+impl Default for SacConfig {
+    fn default() -> Self {
+        SacConfig {
+            frame_stack: 3,
+            crop: 64,
+            batch_size: 128,
+            updates_per_step: 1.0,
+            conv_layers: 4,
+            filters: 32,
+            feature_dim: 50,
+            hidden: 1024,
+            hidden_layers: 2,
+            lr: 1e-3,
+            alpha_lr: 1e-4,
+            alpha_beta1: 0.5,
+            init_temperature: 0.1,
+            gamma: 0.99,
+            critic_tau: 0.01,
+            encoder_tau: 0.05,
+            actor_update_every: 2,
+            target_update_every: 2,
+            log_std_min: -10.0,
+            log_std_max: 2.0,
+            latent_weight: 1.0,
+            residual: None,
+            prev_action_input: None,
+            odl: None,
+            residual_reg: None,
+            latent_model: None,
+        }
+    }
+}
+
+/// The ResWM parts a plug-in agent runs with, resolved from its switches and the variant.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SacParts {
+    /// The actor outputs δa and `a_t = tanh(a_{t-1} + δa_t)`.
+    pub residual: bool,
+    /// Actor and critic see `a_{t-1}`.
+    pub prev_action_input: bool,
+    /// The encoder is the ODL, `LN(FC(f(o_t) − f'(o_{t−1})))`.
+    pub odl: bool,
+    /// The δa KL to N(0, σ²) and the energy penalty join the actor loss.
+    pub residual_reg: bool,
+    /// A latent transition and reward head on the encoder (conditioned on δa with
+    /// `residual`, on a_t without): DeepMDP's own losses, ResWM's world-model part.
+    pub latent_model: bool,
+    /// RAD's random crop in training.
+    pub augment: bool,
+}
+
+impl Config {
+    pub fn sac_parts(&self) -> SacParts {
+        let (v, s) = (self.model.variant, &self.sac);
+        let residual = s.residual.unwrap_or(v.residual_actions());
+        SacParts {
+            residual,
+            prev_action_input: s.prev_action_input.unwrap_or(v.residual_actions()),
+            odl: s.odl.unwrap_or(v.residual_actions() && v.difference_encoder()),
+            residual_reg: s.residual_reg.unwrap_or(v.regularized()),
+            latent_model: s.latent_model.unwrap_or(self.agent == AgentKind::Deepmdp || v.residual_actions()),
+            augment: self.agent == AgentKind::Rad,
+        }
+    }
 }
 
 /// The paper's ablations, as switches of one code path.
@@ -331,6 +469,18 @@ impl Config {
         if self.act.max_sessions < 1 || t.max_skipped_steps < 1 || t.io_timeout_s < 1 || t.stall_s < 1 {
             bail!("act.max_sessions, train.max_skipped_steps, train.io_timeout_s and train.stall_s must be >= 1");
         }
+        let s = &self.sac;
+        if s.frame_stack < 1 || s.crop < 8 || s.batch_size < 1 || s.filters < 1 || s.feature_dim < 1 || s.hidden < 1 {
+            bail!("sac.frame_stack, sac.batch_size, sac.filters, sac.feature_dim and sac.hidden must be >= 1, sac.crop >= 8");
+        }
+        if s.conv_layers < 1 || s.hidden_layers < 1 || s.actor_update_every < 1 || s.target_update_every < 1 {
+            bail!(
+                "sac.conv_layers, sac.hidden_layers, sac.actor_update_every and sac.target_update_every must be >= 1"
+            );
+        }
+        if !(s.updates_per_step >= 0.0 && s.updates_per_step.is_finite() && (0.0..=1.0).contains(&s.gamma)) {
+            bail!("sac.updates_per_step must be finite and >= 0, sac.gamma in [0, 1]");
+        }
         if self.act.max_batch < 1 {
             bail!("act.max_batch must be >= 1, got {}", self.act.max_batch);
         }
@@ -361,6 +511,9 @@ fn merge(base: &mut toml::Table, over: toml::Table) {
     }
 }
 
+/// Keys no preset sets (unset, they follow another), which `--set` may still set.
+const OPTIONAL: &[&str] = &["sac.residual", "sac.prev_action_input", "sac.odl", "sac.residual_reg", "sac.latent_model"];
+
 fn apply_set(root: &mut toml::Table, set: &str) -> Result<()> {
     let Some((path, raw)) = set.split_once('=') else {
         bail!("--set expects key.path=value, got {set:?}");
@@ -379,7 +532,7 @@ fn apply_set(root: &mut toml::Table, set: &str) -> Result<()> {
             _ => bail!("--set {path}: no section {k:?}"),
         };
     }
-    if !table.contains_key(*last) {
+    if !table.contains_key(*last) && !OPTIONAL.contains(&path.trim()) {
         bail!("--set {path}: no key {last:?} in that section");
     }
     table.insert(last.to_string(), value);

@@ -57,6 +57,11 @@ struct Args {
     #[arg(long)]
     variant: Option<String>,
 
+    /// Shortcut for --set agent=...: dreamer (the world model), or a model-free pixel agent
+    /// the ResWM module plugs into: sac, rad or deepmdp (their settings: [sac]).
+    #[arg(long)]
+    agent: Option<String>,
+
     /// Shortcut for --set device=...: cpu, cuda or auto.
     #[arg(long)]
     device: Option<String>,
@@ -100,6 +105,9 @@ fn run() -> Result<()> {
     }
     if let Some(variant) = &args.variant {
         sets.push(format!("model.variant=\"{variant}\""));
+    }
+    if let Some(agent) = &args.agent {
+        sets.push(format!("agent=\"{agent}\""));
     }
     if let Some(device) = &args.device {
         sets.push(format!("device=\"{device}\""));

@@ -15,11 +15,14 @@ use tonic::service::interceptor::InterceptedService;
 use tonic::transport::server::TcpIncoming;
 
 use crate::agent::dreamer::Dreamer;
+use crate::agent::sac::Sac;
 use crate::agent::{Agent, Learner};
 use crate::auth;
 use crate::checkpoint;
+use crate::config::AgentKind;
 use crate::config::Config;
 use crate::engine::{Engine, Store};
+use crate::learn::limiter::Limiter;
 use crate::learn::replay::log::ReplayLog;
 use crate::learn::replay::writer::LogWriter;
 use crate::learn::replay::Replay;
@@ -70,7 +73,10 @@ impl Server {
     /// Resumes from the checkpoint folder's latest checkpoint, if it has one, and starts
     /// the trainer and the acting engine over one replay store and weight publication.
     pub fn start(options: Options) -> Result<Server> {
-        Self::start_agent::<Dreamer>(options)
+        match options.cfg.agent {
+            AgentKind::Dreamer => Self::start_agent::<Dreamer>(options),
+            AgentKind::Sac | AgentKind::Rad | AgentKind::Deepmdp => Self::start_agent::<Sac>(options),
+        }
     }
 
     fn start_agent<A: Agent>(options: Options) -> Result<Server> {
@@ -111,7 +117,10 @@ impl Server {
         );
         let store = Store { replay: replay.clone(), stats: stats.clone(), log };
         let (engine, acting) = Engine::<A>::spawn(cfg.clone(), store, publication, handle.clone(), acting_start);
-        let service = AgentService::new(engine, handle, stats.clone(), cfg.clone(), A::NAME, options.token.is_some());
+        let limiter = Limiter::new(&<A::Learner as Learner>::sampling(cfg), cfg.train.prefill_steps);
+        let name = cfg.agent.name();
+        let service =
+            AgentService::new(engine, handle, stats.clone(), cfg.clone(), name, limiter, options.token.is_some());
         Ok(Server { service, options, stats, replay, trainer, acting })
     }
 

@@ -32,9 +32,9 @@ impl AgentService {
         stats: Arc<Stats>,
         cfg: Config,
         agent: &'static str,
+        limiter: Limiter,
         token_configured: bool,
     ) -> Self {
-        let limiter = Limiter::new(&cfg.train);
         AgentService { engine, trainer, stats, cfg, limiter, agent, token_configured }
     }
 }
@@ -152,7 +152,7 @@ impl Agent for AgentService {
             losses: trainer.losses.into_iter().map(|(k, v)| (k, v as f32)).collect(),
             train_ratio: s.train_ratio(),
             preset: self.cfg.preset.clone(),
-            target_train_ratio: self.cfg.train.train_ratio,
+            target_train_ratio: self.limiter.ratio,
             prefill_steps: self.cfg.train.prefill_steps,
             variant: self.cfg.model.variant.name().to_string(),
             config_toml: self.cfg.to_toml(),

@@ -166,11 +166,9 @@ impl TryFrom<&pb::EnvSpec> for EnvSpec {
         }
         let obs = match (pb::DType::try_from(obs.dtype), shape.as_slice()) {
             (Ok(pb::DType::Uint8), &[height, width, channels]) => {
-                // Four stride-2 convolutions and their transposes: sides must divide by 16.
-                if height % 16 != 0 || width % 16 != 0 || height > 1024 || width > 1024 {
+                if height > 1024 || width > 1024 {
                     return Err(Error::invalid(format!(
-                        "pixel observations need height and width that are multiples of 16 \
-                         and at most 1024, got {height}x{width}"
+                        "pixel observations need height and width of at most 1024, got {height}x{width}"
                     )));
                 }
                 if !(1..=16).contains(&channels) {

@@ -6,20 +6,19 @@ use std::collections::BTreeMap;
 use anyhow::Result;
 use tch::{nn, Device, Kind, Tensor};
 
-use super::{Agent, Choice, Learner, Policy, Step};
+use super::{Agent, Choice, Learner, Policy, Sampling, Step};
 use crate::checkpoint::Component;
 use crate::config::Config;
 use crate::learn::learner::DreamerLearner;
-use crate::learn::replay::Batch;
+use crate::learn::replay::{assemble, Batch, Episode};
 use crate::model::rssm::State;
 use crate::model::{self, Prepared, ResWm};
 use crate::publish::Snapshot;
-use crate::spec::EnvSpec;
+use crate::spec::{EnvSpec, ObsSpec};
 
 pub struct Dreamer;
 
 impl Agent for Dreamer {
-    const NAME: &'static str = "dreamer";
     type Policy = DreamerPolicy;
     type Learner = DreamerLearner;
 }
@@ -44,6 +43,16 @@ pub struct Memory {
 
 impl Policy for DreamerPolicy {
     type Memory = Memory;
+
+    /// Four stride-2 convolutions and their transposes: sides must divide by 16.
+    fn unsupported(_cfg: &Config, spec: &EnvSpec) -> Option<String> {
+        match spec.obs {
+            ObsSpec::Pixels { height, width, .. } if height % 16 != 0 || width % 16 != 0 => {
+                Some(format!("pixel observations need height and width that are multiples of 16, got {height}x{width}"))
+            }
+            _ => None,
+        }
+    }
 
     fn build(cfg: &Config, spec: &EnvSpec) -> Self {
         let device = cfg.device();
@@ -162,12 +171,29 @@ impl Policy for DreamerPolicy {
 }
 
 impl Learner for DreamerLearner {
+    type Batch = Batch;
+
     fn build(cfg: &Config, spec: &EnvSpec, weights: Option<&Snapshot>) -> Self {
         DreamerLearner::new(cfg, spec, weights)
     }
 
+    /// Windows of `seq_len` observations; the ratio counts every one of them.
+    fn sampling(cfg: &Config) -> Sampling {
+        let t = &cfg.train;
+        Sampling {
+            batch: t.batch_size as usize,
+            len: t.seq_len as usize,
+            replayed: (t.batch_size * t.seq_len) as u64,
+            ratio: t.train_ratio,
+        }
+    }
+
     fn spec(&self) -> &EnvSpec {
         &self.spec
+    }
+
+    fn assemble(&self, picks: &[(std::sync::Arc<Episode>, usize)]) -> Batch {
+        assemble(picks, self.cfg.train.seq_len as usize, &self.spec, self.cfg.device())
     }
 
     fn train_step(&mut self, batch: &Batch) -> Result<BTreeMap<String, f64>> {

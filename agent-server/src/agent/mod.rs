@@ -1,24 +1,26 @@
 //! The agent interface: what the acting engine and the trainer need of an agent family,
 //! so that a second family plugs in without touching the engine, the trainer, the
-//! service or the wire contract. One family today: the ResWM world model with its
-//! Dreamer-style actor-critic ([`dreamer::Dreamer`]).
+//! service or the wire contract. Two families: the ResWM world model with its
+//! Dreamer-style actor-critic ([`dreamer::Dreamer`]), and the model-free pixel agents the
+//! paper plugs the ResWM module into, SAC, RAD and DeepMDP ([`sac::Sac`]).
 pub mod dreamer;
+pub mod sac;
 
 use std::collections::BTreeMap;
+use std::sync::Arc;
 
 use anyhow::Result;
 use tch::Tensor;
 
 use crate::checkpoint::Component;
 use crate::config::Config;
-use crate::learn::replay::Batch;
+use crate::learn::replay::Episode;
 use crate::publish::Snapshot;
 use crate::spec::EnvSpec;
 
-/// An agent family: its acting half, its training half, and the name `Status` and
-/// checkpoints give it.
+/// An agent family: its acting half and its training half. `Status` and checkpoints
+/// name the agent by `cfg.agent` (one family serves sac, rad and deepmdp).
 pub trait Agent: 'static {
-    const NAME: &'static str;
     type Policy: Policy;
     type Learner: Learner;
 }
@@ -50,6 +52,11 @@ pub trait Policy: Sized {
     /// What one session carries from one step to the next.
     type Memory;
 
+    /// Why this agent cannot act in an env of `spec`, if it cannot (asked before the
+    /// first session's policy is built).
+    fn unsupported(_cfg: &Config, _spec: &EnvSpec) -> Option<String> {
+        None
+    }
     /// A fresh policy for `spec`, initialised from `cfg.seed`, at version 0.
     fn build(cfg: &Config, spec: &EnvSpec) -> Self;
     /// Its weights, for the trainer to start from.
@@ -65,15 +72,33 @@ pub trait Policy: Sized {
     fn prepare(&self, _memories: Vec<&mut Self::Memory>) {}
 }
 
+/// What one gradient step replays.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Sampling {
+    /// Windows picked from replay, and the observations in each.
+    pub batch: usize,
+    pub len: usize,
+    /// Replayed steps the train ratio counts for one gradient step.
+    pub replayed: u64,
+    /// Replayed steps per ingested env step the trainer holds.
+    pub ratio: f64,
+}
+
 /// The training half, owned by the trainer thread.
 pub trait Learner: Sized + Send + 'static {
+    /// What a gradient step trains on.
+    type Batch;
     /// A fresh learner for `spec`; with `weights`, it starts from them.
     fn build(cfg: &Config, spec: &EnvSpec, weights: Option<&Snapshot>) -> Self;
+    /// What a gradient step replays, for this config.
+    fn sampling(cfg: &Config) -> Sampling;
     fn spec(&self) -> &EnvSpec;
+    /// Picked windows into the tensors of a batch (outside the replay lock).
+    fn assemble(&self, picks: &[(Arc<Episode>, usize)]) -> Self::Batch;
     /// One gradient step on a replayed batch; returns what it reports (loss terms,
     /// gradient norms, `time/*` phases). A [`NonFinite`] error means the step was
     /// skipped (the trainer counts it and goes on); any other error stops the trainer.
-    fn train_step(&mut self, batch: &Batch) -> Result<BTreeMap<String, f64>>;
+    fn train_step(&mut self, batch: &Self::Batch) -> Result<BTreeMap<String, f64>>;
     fn snapshot(&self, version: u64) -> Snapshot;
     /// The state a checkpoint holds, by name.
     fn components(&self) -> Vec<(&'static str, &dyn Component)>;

@@ -30,7 +30,7 @@ impl<A: Agent> Engine<A> {
         *self.store.stats.spec.lock().expect("stats lock") = Some(spec.clone());
         tracing::info!(
             "acting model ({}) for [{spec}]: {} parameters, version {}",
-            A::NAME,
+            self.cfg.agent.name(),
             policy.parameters(),
             policy.version()
         );

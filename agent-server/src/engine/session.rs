@@ -160,6 +160,10 @@ impl<A: Agent> Engine<A> {
         eval: bool,
         opener: Option<SocketAddr>,
     ) -> Result<(u64, EnvSpec), Error> {
+        // A spec no model of this agent could serve is a bad argument, whatever is installed.
+        if let Some(why) = <A::Policy as crate::agent::Policy>::unsupported(&self.cfg, &spec) {
+            return Err(Error::invalid(format!("{} cannot act in [{spec}]: {why}", self.cfg.agent.name())));
+        }
         match &self.acting {
             Some(acting) if acting.spec != spec => {
                 return Err(Error::precondition(format!(

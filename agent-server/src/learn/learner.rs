@@ -101,7 +101,7 @@ impl Clock {
 
 /// A non-finite term ends the step before the next update: a world-model term skips the
 /// whole step, a behaviour term the actor's and the critic's updates.
-fn ensure_finite(terms: &BTreeMap<String, f64>, what: &str) -> Result<()> {
+pub(crate) fn ensure_finite(terms: &BTreeMap<String, f64>, what: &str) -> Result<()> {
     if let Some((k, v)) = terms.iter().find(|(_, v)| !v.is_finite()) {
         return Err(NonFinite(format!("{what} term {k} is {v}: not finite (all terms: {terms:?})")).into());
     }
@@ -111,8 +111,6 @@ fn ensure_finite(terms: &BTreeMap<String, f64>, what: &str) -> Result<()> {
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
-    use crate::agent::dreamer::Dreamer;
-    use crate::agent::Agent;
     use crate::checkpoint;
     use crate::config::Dtype;
     use crate::learn::replay::{assemble, Episode, Frames};
@@ -339,9 +337,9 @@ pub(crate) mod tests {
         // A sampler state above i64::MAX, which a TOML integer could not hold.
         let run = Run { learner, sampler: Rng::new(9), counters };
         assert!(run.sampler.state() > i64::MAX as u64);
-        let path = run.save(Dreamer::NAME, &dir, &cfg).unwrap();
+        let path = run.save("dreamer", &dir, &cfg).unwrap();
         assert_eq!(checkpoint::latest(&dir).unwrap(), Some(path.clone()));
-        let back = Run::restore::<Dreamer>(&path, &cfg).unwrap();
+        let back = Run::<DreamerLearner>::restore(&path, &cfg).unwrap();
         assert_eq!(back.counters, run.counters);
         assert_eq!(back.sampler.state(), run.sampler.state());
         assert_eq!(back.learner.norm, run.learner.norm);
@@ -382,12 +380,12 @@ pub(crate) mod tests {
         // Another model's checkpoint is refused with the difference named.
         let mut other = cfg.clone();
         other.model.deter += 1;
-        let err = Run::restore::<Dreamer>(&path, &other).err().expect("refused");
+        let err = Run::<DreamerLearner>::restore(&path, &other).err().expect("refused");
         assert!(format!("{err:#}").contains("model config differs"), "{err:#}");
         // Non-finite weights are never written.
         let _ = tch::no_grad(|| learner.vs.variables().values().next().unwrap().get(0).fill_(f64::NAN));
         let run = Run { learner, sampler: Rng::new(9), counters: Counters::default() };
-        let err = run.save(Dreamer::NAME, &dir, &cfg).expect_err("refused");
+        let err = run.save("dreamer", &dir, &cfg).expect_err("refused");
         assert!(format!("{err:#}").contains("non-finite"), "{err:#}");
         assert_eq!(checkpoint::latest(&dir).unwrap(), Some(path.clone()));
         // What the layers compute in is not part of the weights: that loads.
@@ -395,7 +393,7 @@ pub(crate) mod tests {
         let flip = |d| if d == Dtype::Float32 { Dtype::Bfloat16 } else { Dtype::Float32 };
         other.model.conv_dtype = flip(cfg.model.conv_dtype);
         other.model.dense_dtype = flip(cfg.model.dense_dtype);
-        assert!(Run::restore::<Dreamer>(&path, &other).is_ok());
+        assert!(Run::<DreamerLearner>::restore(&path, &other).is_ok());
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -6,7 +6,7 @@
 //! It keeps no state of its own: everything follows from the run's counters (env steps
 //! ingested, gradient steps taken), which checkpoints save, so a resumed run holds the
 //! same ratio.
-use crate::config::TrainConfig;
+use crate::agent::Sampling;
 
 /// How far the trainer may fall behind, as a fraction of the replayed steps due, before
 /// clients should wait: without it a client would stop at every episode end, for a
@@ -24,12 +24,8 @@ pub struct Limiter {
 }
 
 impl Limiter {
-    pub fn new(train: &TrainConfig) -> Self {
-        Limiter {
-            ratio: train.train_ratio,
-            prefill: train.prefill_steps,
-            per_step: (train.batch_size * train.seq_len) as u64,
-        }
+    pub fn new(sampling: &Sampling, prefill: u64) -> Self {
+        Limiter { ratio: sampling.ratio, prefill, per_step: sampling.replayed }
     }
 
     /// Gradient steps due after `ingested` env steps: none during prefill, one as soon as

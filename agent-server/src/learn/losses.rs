@@ -16,6 +16,17 @@
 //! S is an EMA of the 5th–95th percentile range of R (DreamerV3's return normalisation).
 //! Discrete: the KL regularizer is KL(π ‖ softmax(κ·onehot(a_{k−1}))), the pull towards
 //! "keep the last action" that N(0, σ²) is for continuous residuals; the energy term is ‖δℓ‖².
+//!
+//! Model-free plug-in agents (SAC, RAD, DeepMDP; per replayed transition, averaged):
+//!   critic  = (Q1(z_t, a) − y)² + (Q2(z_t, a) − y)²,
+//!             y = r_t + γ·(1 − d_{t+1})·(min Q̄(z̄_{t+1}, a') − α·log π(a'|z_{t+1}))   (Q̄ the slow critic)
+//!   actor   = α·log π(a|z_t) − min Q(sg z_t, a)      a ~ π, through the reparameterised sample
+//!             + β_KL·KL(π(δa|·) ‖ N(0, σ²I)) + λ_Δ·‖δa‖²   with the ResWM regularizers
+//!   alpha   = α·(−log π − H̄),  H̄ = −|A|            the temperature
+//!   latent  = ‖T(z_t, u_t) − sg(z_{t+1})‖² + (R(z_t, u_t) − r_t)²   DeepMDP, ResWM's latent model
+//! `a` is the action the critic sees: a_t, or [a_t, a_{t−1}] when it sees the last action;
+//! log π is of the env action a_t = tanh(x), x the Gaussian's sample (with residual
+//! actions x = a_{t−1} + δa_t), so log π = log N(x) − Σ log(1 − a_t²).
 use std::collections::BTreeMap;
 
 use tch::nn::Module;
@@ -129,6 +140,41 @@ pub fn residual_kl(mean: &Tensor, std: &Tensor, sigma: f64) -> Tensor {
 /// `λ_Δ·‖δa‖²` per row; its gradient is `2·λ_Δ·δa`.
 pub fn energy_penalty(residual: &Tensor, weight: f64) -> Tensor {
     residual.square().sum_dim_intlist(-1, false, Kind::Float) * weight
+}
+
+/// `log π(a)` of a tanh-squashed Gaussian whose sample was `mean + std·noise`, and
+/// `a = tanh(·)` of it (plus any offset): per row.
+pub fn squashed_log_prob(noise: &Tensor, std: &Tensor, action: &Tensor) -> Tensor {
+    let gauss = (noise.square() * -0.5 - std.log() - 0.5 * (2.0 * std::f64::consts::PI).ln()).sum_dim_intlist(
+        -1,
+        false,
+        Kind::Float,
+    );
+    gauss - (action.square().neg() + 1.0 + 1e-6).log().sum_dim_intlist(-1, false, Kind::Float)
+}
+
+/// The twin critics' squared TD errors against the (detached) target `y`.
+pub fn critic_loss(q1: &Tensor, q2: &Tensor, y: &Tensor) -> Tensor {
+    let y = y.detach();
+    (q1 - &y).square().mean(Kind::Float) + (q2 - &y).square().mean(Kind::Float)
+}
+
+/// `α·log π − min(Q1, Q2)`, α detached.
+pub fn sac_actor_loss(log_pi: &Tensor, q1: &Tensor, q2: &Tensor, alpha: &Tensor) -> Tensor {
+    (alpha.detach() * log_pi - q1.minimum(q2)).mean(Kind::Float)
+}
+
+/// The temperature's loss: α rises while the policy's entropy is below `target_entropy`.
+pub fn temperature_loss(log_alpha: &Tensor, log_pi: &Tensor, target_entropy: f64) -> Tensor {
+    (log_alpha.exp() * (-log_pi.detach() - target_entropy)).mean(Kind::Float)
+}
+
+/// DeepMDP's latent losses: the transition's squared error against the next features
+/// (detached, so the encoder is not pulled towards whatever the transition predicts)
+/// and the reward head's.
+pub fn latent_losses(next_pred: &Tensor, next: &Tensor, reward_pred: &Tensor, reward: &Tensor) -> (Tensor, Tensor) {
+    let transition = (next_pred - next.detach()).square().sum_dim_intlist(-1, false, Kind::Float).mean(Kind::Float);
+    (transition, (reward_pred - reward).square().mean(Kind::Float))
 }
 
 /// EMA of the 5th–95th percentile range of returns; the actor divides by max(1, S).

@@ -12,7 +12,7 @@ use anyhow::Context;
 use tokio::sync::oneshot;
 
 use super::limiter::Limiter;
-use super::replay::{assemble, Replay};
+use super::replay::Replay;
 use crate::agent::{Agent, Learner, NonFinite};
 use crate::checkpoint::{self, Meta, Saved};
 use crate::config::Config;
@@ -81,15 +81,15 @@ impl<L: Learner> Run<L> {
 
     /// Loads the checkpoint folder `path` for a server running agent `A` with `cfg`,
     /// within `train.io_timeout_s`.
-    pub fn restore<A: Agent<Learner = L>>(path: &Path, cfg: &Config) -> anyhow::Result<Self> {
+    pub fn restore(path: &Path, cfg: &Config) -> anyhow::Result<Self> {
         let (owned, cfg) = (path.to_path_buf(), cfg.clone());
         let what = format!("reading the checkpoint {}", path.display());
-        checkpoint::within(Duration::from_secs(cfg.train.io_timeout_s), &what, move || Self::read::<A>(&owned, &cfg))
+        checkpoint::within(Duration::from_secs(cfg.train.io_timeout_s), &what, move || Self::read(&owned, &cfg))
     }
 
-    fn read<A: Agent<Learner = L>>(path: &Path, cfg: &Config) -> anyhow::Result<Self> {
+    fn read(path: &Path, cfg: &Config) -> anyhow::Result<Self> {
         let saved = Saved::open(path)?;
-        saved.check(A::NAME, cfg)?;
+        saved.check(cfg.agent.name(), cfg)?;
         let mut run =
             Run { learner: L::build(cfg, &saved.meta.spec, None), sampler: Rng::new(0), counters: Counters::default() };
         let mut parts = run.learner.components_mut();
@@ -102,7 +102,7 @@ impl<L: Learner> Run<L> {
 
 /// A run resumed from a checkpoint: the acting path starts from its weights.
 pub fn resume<A: Agent>(path: &Path, cfg: &Config) -> anyhow::Result<Run<A::Learner>> {
-    Run::restore::<A>(path, cfg).with_context(|| format!("resuming from {}", path.display()))
+    Run::<A::Learner>::restore(path, cfg).with_context(|| format!("resuming from {}", path.display()))
 }
 
 pub struct Trainer {
@@ -183,7 +183,7 @@ impl Shared {
             .as_ref()
             .ok_or_else(|| Error::precondition("this server was started without --checkpoint-dir: nowhere to save"))?;
         run.counters = self.stats.counters(self.publication.version());
-        let saved = run.save(A::NAME, dir, &self.cfg);
+        let saved = run.save(self.cfg.agent.name(), dir, &self.cfg);
         let mut error = self.stats.checkpoint_error.lock().expect("stats lock");
         let path = match saved {
             Ok(path) => path,
@@ -204,7 +204,7 @@ impl Shared {
     }
 
     fn load<A: Agent>(&self, run: &mut Option<Run<A::Learner>>, path: PathBuf) -> Result<u64, Error> {
-        let loaded = Run::restore::<A>(&path, &self.cfg).map_err(|e| Error::precondition(format!("{e:#}")))?;
+        let loaded = Run::<A::Learner>::restore(&path, &self.cfg).map_err(|e| Error::precondition(format!("{e:#}")))?;
         let Some(current) = run.as_ref() else {
             return Err(Error::precondition("open a session first: the server has no model yet"));
         };
@@ -250,8 +250,9 @@ fn run<A: Agent>(sh: &Shared, resumed: Option<Run<A::Learner>>, rx: Receiver<Req
     tch::set_num_threads(sh.cfg.train.threads);
     let mut run = resumed;
     let t = &sh.cfg.train;
-    let (b, l) = (t.batch_size as usize, t.seq_len as usize);
-    let limiter = Limiter::new(t);
+    let sampling = <A::Learner as Learner>::sampling(&sh.cfg);
+    let (b, l) = (sampling.batch, sampling.len);
+    let limiter = Limiter::new(&sampling, t.prefill_steps);
     let mut skipped_in_a_row = 0;
 
     while !sh.stop.load(Ordering::SeqCst) {
@@ -293,7 +294,7 @@ fn run<A: Agent>(sh: &Shared, resumed: Option<Run<A::Learner>>, rx: Receiver<Req
             continue;
         };
         sh.publication.set_trainer_busy(true);
-        let batch = assemble(&picks, l, r.learner.spec(), sh.cfg.device());
+        let batch = r.learner.assemble(&picks);
         let terms = r.learner.train_step(&batch);
         sh.publication.set_trainer_busy(false);
         let terms = match terms {

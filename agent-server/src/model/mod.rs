@@ -5,6 +5,7 @@ pub mod nets;
 pub mod odl;
 pub mod residual;
 pub mod rssm;
+pub mod sac;
 
 use tch::nn::{self, Module};
 use tch::{Device, Tensor};

@@ -54,10 +54,12 @@ class RunSpec:
     eval_episodes: int
     random_episodes: int = 5
     overrides: list[str] = field(default_factory=list)
+    agent: str = "dreamer"
 
     def folder(self, root: pathlib.Path, name: str) -> pathlib.Path:
         slug = self.env.replace("/", "-") + "".join(f"-{k}={v}" for k, v in sorted(self.env_args.items()))
-        return root / name / slug / self.variant / f"seed{self.seed}"
+        who = self.variant if self.agent == "dreamer" else f"{self.agent}-{self.variant}"
+        return root / name / slug / who / f"seed{self.seed}"
 
 
 def random_returns(env, episodes: int, seed: int) -> list[float]:
@@ -104,7 +106,8 @@ def _resume_point(spec: RunSpec, folder: pathlib.Path) -> list[dict] | None:
     """The metrics of an unfinished run of this same spec, up to its last evaluation
     (what came after it is done again); None where there is nothing to resume."""
     try:
-        if json.loads((folder / "run.json").read_text()) != asdict(spec):
+        # (runs written before the agent field were of the world model)
+        if {"agent": "dreamer", **json.loads((folder / "run.json").read_text())} != asdict(spec):
             return None
         lines = (folder / "metrics.jsonl").read_text().splitlines()
     except (OSError, ValueError):
@@ -151,7 +154,8 @@ def run_one(spec: RunSpec, folder: pathlib.Path, progress=print) -> dict:
     base = evals[-1]["agent_steps"] if evals else 0
     if evals:
         log({"type": "resume", "agent_steps": base, "env_steps": base * repeat, "wall_s": evals[-1]["wall_s"]})
-    args = ["--seed", str(spec.seed), "--variant", spec.variant, "--checkpoint-dir", str(folder / "ckpt")]
+    args = ["--seed", str(spec.seed), "--agent", spec.agent, "--variant", spec.variant,
+            "--checkpoint-dir", str(folder / "ckpt")]
     for s in spec.overrides:
         args += ["--set", s]
     with LocalServer(preset=spec.preset, args=tuple(args), log_path=folder / "server.log") as server, \
@@ -231,6 +235,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--variants", default="full", help=f"comma-separated, of {', '.join(VARIANTS)}")
     p.add_argument("--seeds", default="0", help="comma-separated")
     p.add_argument("--preset", default="cpu")
+    p.add_argument("--agent", default="dreamer", choices=["dreamer", "sac", "rad", "deepmdp"],
+                   help="the world model, or a model-free pixel agent the ResWM module plugs into")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="server config override")
     p.add_argument("--steps", type=int, default=16000, help="agent steps of training per run")
     p.add_argument("--eval-every", type=int, default=2000)
@@ -246,7 +252,7 @@ def main(argv: list[str] | None = None) -> int:
     env_args = env_kwargs(args.env_arg)
     specs = [
         RunSpec(env, env_args, v, int(seed), args.preset, args.steps, args.eval_every, args.eval_episodes,
-                args.random_episodes, args.set)
+                args.random_episodes, args.set, args.agent)
         # Seed-major: a sweep stopped part-way has every variant for its first seeds.
         for env in args.env for seed in args.seeds.split(",") for v in variants
     ]

@@ -4,6 +4,7 @@ mod batch;
 mod episode;
 mod frames;
 pub mod log;
+pub mod stacks;
 pub mod writer;
 
 use std::collections::VecDeque;

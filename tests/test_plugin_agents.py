@@ -1,0 +1,89 @@
+"""The model-free plug-in agents (sac, rad, deepmdp), without and with the ResWM module,
+against the real server: each learns a small pixel task within seconds at the tiny size."""
+import time
+
+import grpc
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium import spaces
+from gymnasium.utils.env_checker import check_env
+
+from reswm_client import AgentClient
+from reswm_client.driver import Driver
+
+
+class Brightness(gym.Env):
+    """Every pixel shows one grey level x in [-1, 1], which drifts as a random walk; the
+    reward is 1 - |a - x| / 2, so an agent that reads the frame and holds its action on x
+    earns 1 a step, one that acts at random about 2/3."""
+
+    def __init__(self, side=16, steps=10):
+        self.observation_space = spaces.Box(0, 255, (side, side, 3), np.uint8)
+        self.action_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
+        self.side, self.steps = side, steps
+
+    def _obs(self):
+        return np.full((self.side, self.side, 3), int((self.x + 1) * 127.5), np.uint8)
+
+    def reset(self, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t, self.x = 0, float(self.np_random.uniform(-1, 1))
+        return self._obs(), {}
+
+    def step(self, action):
+        reward = 1 - abs(float(action[0]) - self.x) / 2
+        self.t += 1
+        self.x = float(np.clip(self.x + self.np_random.normal(0, 0.3), -1, 1))
+        return self._obs(), reward, False, self.t >= self.steps, {}
+
+
+def test_the_toy_task_is_a_gymnasium_env():
+    check_env(Brightness(), skip_render_check=True)
+
+
+def returns(client, env, episodes, eval, seed, wait=False):
+    session = client.open_session(env.observation_space, env.action_space, eval=eval)
+    driver, out = Driver(env, session), []
+    driver.on_episode(lambda ep: out.append(ep.ret))
+    driver.reset(seed=seed)
+    for _ in range(episodes):
+        driver(episodes=1)
+        while wait and client.status().trainer_behind:  # hold the train ratio
+            time.sleep(0.01)
+    return out
+
+
+@pytest.mark.parametrize("agent,variant,side", [
+    ("sac", "absolute", 16), ("sac", "full", 16), ("rad", "full", 20), ("deepmdp", "absolute", 16),
+])
+def test_each_plug_in_agent_improves_its_return(server_factory, agent, variant, side):
+    # A one-step task: a short horizon makes its values quick to learn.
+    server = server_factory(args=["--agent", agent, "--variant", variant, "--set", "train.prefill_steps=100",
+                                  "--set", "sac.gamma=0.5"])
+    env = Brightness(side)
+    with AgentClient(server.address, timeout=30) as c:
+        st = c.status()
+        assert (st.agent, st.variant) == (agent, variant)
+        trained = returns(c, env, 200, eval=False, seed=0, wait=True)
+        final = returns(c, env, 10, eval=True, seed=1)
+        st = c.status()
+    # The first 10 episodes are the prefill's random actions.
+    random = np.mean(trained[:10])
+    assert st.gradient_steps > 1500 and st.model_version > 0
+    # Acting at random earns ~6.7 (a standard deviation of ~0.2 over 10 episodes); these
+    # reach 7.8-9.6 in 200 episodes, and ~9 in 300.
+    assert np.mean(final) > random + 0.8, (agent, variant, random, np.mean(final), dict(st.losses))
+    assert ("actor/residual_kl" in st.losses) == (variant == "full")
+    assert ("latent/transition" in st.losses) == (variant == "full" or agent == "deepmdp")
+
+
+def test_a_plug_in_agent_refuses_what_it_cannot_act_in(server_factory):
+    server = server_factory(args=["--agent", "rad"])
+    with AgentClient(server.address, timeout=30) as c:
+        for obs, why in [(spaces.Box(-1.0, 1.0, (4,), np.float32), "pixel observations"),
+                         (spaces.Box(0, 255, (16, 16, 3), np.uint8), "larger for RAD's random crop")]:
+            with pytest.raises(grpc.RpcError) as err:
+                c.open_session(obs, spaces.Box(-1.0, 1.0, (1,), np.float32))
+            assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+            assert why in err.value.details(), err.value.details()
