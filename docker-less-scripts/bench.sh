@@ -27,6 +27,10 @@ out=docker-less-scripts/results/bench/bench.md
     echo
     "$bin/bench-train" --presets "dv3-small dv3-default" --obs pixels --steps 3 --set 'model.conv_dtype="float32"' --set 'model.dense_dtype="float32"' | head -4
     echo
+    echo "## The model-free plug-in agents' update (bench-sac, 1 libtorch thread as train.threads)"
+    echo
+    "$bin/bench-sac" --preset cpu
+    echo
     echo "## Acting forward pass alone (bench-act, act.threads)"
     echo
     "$bin/bench-act"

@@ -134,7 +134,9 @@ impl Policy for SacPolicy {
             let action = if parts.residual { (&prev_action + &x).tanh() } else { x.tanh() };
             (action, x)
         });
-        let (actions, residuals) = (to_vec(&action), to_vec(&x));
+        // The reply's residual: δa_t, or (absolute, as the world model's) the change a_t − a_{t−1}.
+        let residual = if parts.residual { x } else { &action - &prev_action };
+        let (actions, residuals) = (to_vec(&action), to_vec(&residual));
         let a = a as usize;
         memories
             .into_iter()

@@ -276,9 +276,10 @@ mod tests {
             let m = first.into_iter().next().unwrap().memory;
             let next = policy.act(&[Step { obs: frame(200), memory: Some(&m), deterministic: false }]);
             for (d, &p) in prev.iter().enumerate() {
-                let offset = if full { p } else { 0.0 };
-                let want = (offset + next[0].residual[d]).tanh();
-                assert!((next[0].action[d] - want).abs() < 1e-5, "{variant:?}: {:?} vs {want}", next[0].action);
+                // full: a_t = tanh(a_{t−1} + δa_t); absolute reports the change a_t − a_{t−1}.
+                let (got, residual) = (next[0].action[d], next[0].residual[d]);
+                let want = if full { (p + residual).tanh() } else { p + residual };
+                assert!((got - want).abs() < 1e-5, "{variant:?}: {:?} vs {want}", next[0].action);
             }
             assert_eq!(next[0].input, if full { next[0].residual.clone() } else { next[0].action.clone() });
         }
