@@ -29,12 +29,16 @@ pub struct Imagination {
     pub residual: Tensor,    // [H, N, A]: δa_k (reparametrised) or δℓ_k, as the actor reports it
     pub input: Tensor,       // [H, N, U]: u_k, what the transition and the reward head see
     pub policy: Policy,
+    /// [N]: whether each start state continues (0 at a terminal final observation): every
+    /// weight of its rollout carries it, so nothing is learnt from acting past a terminal.
+    pub start_cont: Tensor,
 }
 
 /// Rolls the actor and the prior for `horizon` steps. For continuous actions the
 /// sample is reparametrised, so gradients flow from the features back into the actor
-/// through the dynamics; the start states are detached.
-pub fn imagine(m: &ResWm, start: &State, start_prev_action: &Tensor, horizon: i64) -> Imagination {
+/// through the dynamics; the start states are detached. `start_cont` [N] is each start
+/// state's continue flag (replay's: 0 where it is terminal).
+pub fn imagine(m: &ResWm, start: &State, start_prev_action: &Tensor, start_cont: &Tensor, horizon: i64) -> Imagination {
     let n = start.deter.size()[0];
     let stochastic = Tensor::zeros([n], (Kind::Bool, start.deter.device()));
     let mut state = start.detach();
@@ -84,5 +88,6 @@ pub fn imagine(m: &ResWm, start: &State, start_prev_action: &Tensor, horizon: i6
         residual: stack(&residuals),
         input: stack(&inputs),
         policy,
+        start_cont: start_cont.detach(),
     }
 }

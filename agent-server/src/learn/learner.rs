@@ -66,7 +66,7 @@ impl DreamerLearner {
 
         // Every posterior state of the window starts a rollout, with its a_{t-1}.
         let start = roll.post.detach().flatten_batch();
-        let imag = imagine(&self.model, &start, &batch.prev_action.flatten(0, 1), t.horizon);
+        let imag = imagine(&self.model, &start, &batch.prev_action.flatten(0, 1), &batch.cont.flatten(0, 1), t.horizon);
         clock.lap(&mut terms, "time/imagine");
         let b = losses::behavior_losses(&self.model, &imag, self.cfg.model.variant, t, &mut self.norm);
         terms.extend(b.terms);
@@ -238,7 +238,7 @@ pub(crate) mod tests {
         let batch = synthetic_batch(&spec, 2, 4, 8);
         let (_, roll, _) = losses::world_model_loss(&learner.model, &batch, &learner.cfg.train);
         let start = roll.post.detach().flatten_batch();
-        let imag = imagine(&learner.model, &start, &batch.prev_action.flatten(0, 1), 5);
+        let imag = imagine(&learner.model, &start, &batch.prev_action.flatten(0, 1), &batch.cont.flatten(0, 1), 5);
         let actor_params = tensors(&learner.vs, Group::Actor);
         // s_1 depends on the actor only through δa_0 and the transition.
         let through_dynamics = Tensor::run_backward(&[imag.feat.get(1).sum(Kind::Float)], &actor_params, true, false);
@@ -266,6 +266,32 @@ pub(crate) mod tests {
         }
         let moved = actor_params.iter().zip(&actor_before).any(|(now, before)| !now.equal(before));
         assert!(moved, "the actor loss did not move the actor");
+    }
+
+    /// A rollout that starts at a terminal state (a terminated episode's final
+    /// observation) teaches neither actor nor critic anything: its weights are all zero.
+    #[test]
+    fn rollouts_from_terminal_start_states_weigh_nothing() {
+        let _rng = crate::torch_rng_lock();
+        tch::manual_seed(0);
+        let spec = vector_spec();
+        let mut learner = DreamerLearner::new(&tiny(), &spec, None);
+        let batch = synthetic_batch(&spec, 5, 4, 8);
+        let (_, roll, _) = losses::world_model_loss(&learner.model, &batch, &learner.cfg.train);
+        let start = roll.post.detach().flatten_batch();
+        let prev = batch.prev_action.flatten(0, 1);
+        let n = prev.size()[0];
+        let cfg = learner.cfg.clone();
+        let mut losses_from = |cont: f64| {
+            tch::manual_seed(1);
+            let start_cont = Tensor::full([n], cont, (Kind::Float, Device::Cpu));
+            let imag = imagine(&learner.model, &start, &prev, &start_cont, 5);
+            let b = losses::behavior_losses(&learner.model, &imag, cfg.model.variant, &cfg.train, &mut learner.norm);
+            (b.actor.double_value(&[]), b.critic.double_value(&[]))
+        };
+        let (actor, critic) = losses_from(1.0);
+        assert!(actor != 0.0 && critic > 0.0);
+        assert_eq!(losses_from(0.0), (0.0, 0.0));
     }
 
     #[test]

@@ -6,7 +6,8 @@
 //!   cont    = BCE(c(s_t), cont_t)
 //!   kl      = β_dyn·max(F, KL[sg(q) ‖ p]) + β_rep·max(F, KL[q ‖ sg(p)])   (KL balancing, free nats F)
 //!
-//! Behaviour (per imagined step k < H, weighted by w_k = Π_{j<k} γ·c_{j+1}, detached):
+//! Behaviour (per imagined step k < H, weighted by w_k = c_0·Π_{j<k} γ·c_{j+1}, detached;
+//! c_0 the start state's continue flag from replay):
 //!   R_k     = r_k + γ·c_{k+1}·((1 − λ)·v'(s_{k+1}) + λ·R_{k+1}),  R_H = v'(s_H)   (v' the slow critic)
 //!   actor   = −R_k / max(1, S)               continuous: gradient through the dynamics
 //!           = −log π(a_k)·sg(R_k − v'(s_k)) / max(1, S)   discrete: REINFORCE
@@ -240,10 +241,12 @@ pub fn behavior_losses(
     let discount = m.cont.forward(&feat_next).squeeze_dim(-1).sigmoid() * cfg.gamma;
     let target_v = m.critic_target.forward(&Tensor::cat(&[&imag.feat, &imag.prev_action], -1)).squeeze_dim(-1);
     let returns = lambda_return(&reward, &target_v, &discount, cfg.lambda);
+    // w_k = c_0 · Π_{j<k} γ·c_{j+1}: the chain starts with the start state's own flag
+    // (DreamerV2 and V3 do the same), so a rollout from a terminal state weighs nothing.
     let weight = {
         let d = discount.detach();
         let ones = d.narrow(0, 0, 1).ones_like();
-        Tensor::cat(&[ones, d.narrow(0, 0, h - 1)], 0).cumprod(0, Kind::Float)
+        Tensor::cat(&[ones, d.narrow(0, 0, h - 1)], 0).cumprod(0, Kind::Float) * imag.start_cont.unsqueeze(0)
     };
     let scale = norm.update(&returns);
     let wmean = |x: &Tensor| (&weight * x).mean(Kind::Float);
