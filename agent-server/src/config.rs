@@ -543,6 +543,17 @@ fn apply_set(root: &mut toml::Table, set: &str) -> Result<()> {
 mod tests {
     use super::*;
 
+    /// DreamerV1 trains 100 updates of 50 x 50 every 1000 env frames after 5000 prefill
+    /// frames, at action repeat 2; our counts are agent steps.
+    #[test]
+    fn the_paper_preset_holds_dreamer_v1s_ratio_per_agent_step() {
+        let (updates, batch, seq, frames, prefill, repeat) = (100.0, 50.0, 50.0, 1000.0, 5000.0, 2.0);
+        let cfg = Config::preset("paper").unwrap();
+        assert_eq!((cfg.train.batch_size, cfg.train.seq_len), (50, 50));
+        assert_eq!(cfg.train.train_ratio, updates * batch * seq / (frames / repeat));
+        assert_eq!(cfg.train.prefill_steps as f64, prefill / repeat);
+    }
+
     #[test]
     fn every_preset_loads() {
         for name in Config::preset_names() {
