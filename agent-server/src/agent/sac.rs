@@ -17,6 +17,7 @@ use crate::learn::augment::center_crop;
 use crate::learn::replay::stacks::{transitions, Transitions};
 use crate::learn::replay::Episode;
 use crate::learn::sac::{channels, SacLearner};
+use crate::model::residual;
 use crate::model::sac::{preprocess, SacNets};
 use crate::publish::Snapshot;
 use crate::spec::{ActionSpace, EnvSpec, ObsSpec};
@@ -131,7 +132,7 @@ impl Policy for SacPolicy {
             let det: Vec<f32> = steps.iter().map(|s| if s.deterministic { 0.0 } else { 1.0 }).collect();
             let noise = mean.randn_like() * Tensor::from_slice(&det).to_device(self.device).view([-1, 1]);
             let x = &mean + &std * noise;
-            let action = if parts.residual { (&prev_action + &x).tanh() } else { x.tanh() };
+            let action = if parts.residual { residual::compose(&prev_action, &x) } else { residual::squash(&x) };
             (action, x)
         });
         // The reply's residual: δa_t, or (absolute, as the world model's) the change a_t − a_{t−1}.

@@ -14,6 +14,7 @@ use super::losses;
 use super::optim::AdamW;
 use super::replay::stacks::{stack, Transitions};
 use crate::config::Config;
+use crate::model::residual;
 use crate::model::sac::{self, preprocess, SacNets};
 use crate::publish::Snapshot;
 use crate::rng::Rng;
@@ -106,7 +107,7 @@ impl SacLearner {
         let (mean, std) = self.nets.actor.forward(conv, parts.prev_action_input.then_some(prev_action));
         let noise = mean.randn_like();
         let x = &mean + &std * &noise;
-        let action = if parts.residual { (prev_action + &x).tanh() } else { x.tanh() };
+        let action = if parts.residual { residual::compose(prev_action, &x) } else { residual::squash(&x) };
         let log_pi = losses::squashed_log_prob(&noise, &std, &action);
         (action, x, log_pi, mean, std)
     }

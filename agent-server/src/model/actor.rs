@@ -91,7 +91,7 @@ impl Actor {
                 if self.residual {
                     (residual::compose(prev_action, &x), x)
                 } else {
-                    let action = x.tanh();
+                    let action = residual::squash(&x);
                     let change = &action - prev_action;
                     (action, change)
                 }

@@ -17,9 +17,20 @@
 //! - with `transition_prev_action`, `[u_t, a_{t−1}]`.
 use tch::Tensor;
 
-/// `a_t = tanh(a_{t-1} + δa_t)`, elementwise over [B, A].
+/// The largest |a_t|. float32's tanh returns exactly ±1 from |x| ≈ 9 on; an action of
+/// exactly ±1 has no finite pre-image (atanh), makes log(1 − a²) infinite and lies on the
+/// box's edge. Saturated actions are held 2⁻²⁰ inside it instead: a change the env cannot
+/// notice, and tanh's gradient there (below 2e-6) is all but gone either way.
+pub const LIMIT: f64 = 1.0 - 1.0 / 1_048_576.0;
+
+/// `tanh(x)`, held inside (−1, 1) by [`LIMIT`]: the absolute actions' squashing.
+pub fn squash(x: &Tensor) -> Tensor {
+    x.tanh().clamp(-LIMIT, LIMIT)
+}
+
+/// `a_t = tanh(a_{t-1} + δa_t)`, elementwise over [B, A], held inside (−1, 1) by [`LIMIT`].
 pub fn compose(prev_action: &Tensor, residual: &Tensor) -> Tensor {
-    (prev_action + residual).tanh()
+    squash(&(prev_action + residual))
 }
 
 /// `κ·onehot(a_{t-1}) + δℓ_t` over [B, n]; `prev_onehot` is all zeros at episode start.
@@ -76,12 +87,24 @@ mod tests {
     }
 
     #[test]
-    fn composed_actions_stay_inside_the_open_interval() {
+    fn saturated_actions_stay_strictly_inside_and_can_be_left() {
         let _rng = crate::torch_rng_lock();
-        let prev = Tensor::rand([64, 3], (Kind::Float, Device::Cpu)) * 2.0 - 1.0;
-        let res = Tensor::randn([64, 3], (Kind::Float, Device::Cpu)) * 5.0;
-        let a = compose(&prev, &res);
-        assert!(a.abs().max().double_value(&[]) <= 1.0);
+        // Where float32's tanh gives exactly ±1, the composition holds it at ±LIMIT.
+        let big = Tensor::from_slice(&[20.0f32, -20.0, 9.5]);
+        assert_eq!(big.tanh().abs().max().double_value(&[]), 1.0, "float32 tanh saturates");
+        let prev = Tensor::from_slice(&[1.0f32, -1.0, 0.5]);
+        let a = compose(&prev, &big);
+        let got: Vec<f32> = a.shallow_clone().try_into().unwrap();
+        assert_eq!(got, vec![LIMIT as f32, -LIMIT as f32, LIMIT as f32]);
+        assert!(a.atanh().isfinite().all().int64_value(&[]) == 1, "a saturated action has a finite pre-image");
+        assert!(((-a.square() + 1.0).log()).isfinite().all().int64_value(&[]) == 1);
+        // From a saturated a_{t−1}, a finite δa reaches any action: δa = atanh(a) − a_{t−1}.
+        let back = compose(&a, &(Tensor::from_slice(&[0.3f32, -0.3, 0.0]).atanh() - &a));
+        let back: Vec<f32> = back.try_into().unwrap();
+        assert!((back[0] - 0.3).abs() < 1e-6 && (back[1] + 0.3).abs() < 1e-6 && back[2].abs() < 1e-6, "{back:?}");
+        // Below |x| ≈ 7.3 (where tanh passes LIMIT) nothing changes: exactly tanh.
+        let x = Tensor::from_slice(&[0.5f32, -3.0, 6.0]);
+        assert!(squash(&x).equal(&x.tanh()));
     }
 
     #[test]
