@@ -46,12 +46,33 @@ def test_sweep_writes_run_folders_resumes_and_reports(tmp_path, capsys):
     assert experiment.main(sweep_args(tmp_path)) == 0
     assert summaries[0].exists() and summaries[1].stat().st_mtime_ns == stamps[summaries[1]]
 
-    assert plots.main([str(tmp_path / "t")]) == 0
+    assert plots.main([str(tmp_path / "t"), "--budgets", "1000,2000,3000"]) == 0
     report = tmp_path / "t" / "report"
     pngs = sorted(p.name for p in report.glob("*.png"))
     assert len(pngs) == 2 and all(p.stat().st_size > 1000 for p in report.glob("*.png"))
     table = (report / "table.md").read_text()
     assert "V1 absolute" in table and "V4 full (ResWM)" in table and "random policy" in table
+    # Returns at each budget the runs reached (evaluations at 0, 1000 and 2000 env steps).
+    full = json.loads((summaries[1].parent / "metrics.jsonl").read_text().splitlines()[-1])
+    row = next(line for line in table.splitlines() if line.startswith("| dmc/") and "V4 full" in line)
+    assert row.endswith(f"| {full['return_mean']:.1f} | – | – |"), row
+
+
+def test_a_sweep_of_a_plug_in_agent_runs_and_reports_it(tmp_path):
+    args = ["--name", "p", "--root", str(tmp_path), "--env", "dmc/cartpole-swingup", "--agent", "rad",
+            "--env-arg", "action_repeat=8", "--env-arg", "size=(20,20)", "--variants", "absolute,full",
+            "--seeds", "0", "--preset", "tiny", "--steps", "250", "--eval-every", "125", "--eval-episodes", "1",
+            "--random-episodes", "1", "--set", "train.prefill_steps=100"]
+    assert experiment.main(args) == 0
+    folders = sorted(p.parent for p in tmp_path.rglob("summary.json"))
+    assert [f.parent.name for f in folders] == ["rad-absolute", "rad-full"]
+    for folder in folders:
+        config = tomllib.loads((folder / "config.toml").read_text())
+        assert config["agent"] == "rad" and config["model"]["variant"] == folder.parent.name.split("-")[1]
+        assert json.loads((folder / "summary.json").read_text())["gradient_steps"] > 0
+    assert plots.main([str(tmp_path / "p")]) == 0
+    table = (tmp_path / "p" / "report" / "table.md").read_text()
+    assert "| RAD |" in table and "| RAD + ResWM |" in table and "694 ± 28" in table
 
 
 def test_a_killed_run_resumes_from_its_last_evaluation(tmp_path):

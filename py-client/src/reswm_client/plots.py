@@ -1,11 +1,12 @@
 """Figures and tables from experiment run folders alone (no retraining).
 
-    python -m reswm_client.plots runs/NAME [--out runs/NAME/report]
+    python -m reswm_client.plots runs/NAME [--out runs/NAME/report] [--budgets 25000,50000,100000] [--partial]
 
 Writes curves-<env>.png (eval return against env steps and against wall-clock, mean
 and spread over seeds, every variant), traces-<env>.png (the action trace of each
-variant's last evaluation episode, first seed), and table.md (final returns and
-control metrics, mean ± std over seeds).
+variant's last evaluation episode, first seed), and table.md (returns at fixed env-step
+budgets and at the end, beside the paper's where it gives them, and control metrics,
+mean ± std over seeds). With --partial, runs still going count too, up to where they are.
 """
 from __future__ import annotations
 
@@ -20,28 +21,64 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-# The paper's order: V1 … V4.
-ORDER = {"absolute": "V1 absolute", "no-odl": "V2 no-odl", "no-reg": "V3 no-reg", "full": "V4 full (ResWM)"}
+# The paper's order: V1 … V4; the plug-in agents after, each baseline before +ResWM.
+ORDER = {"absolute": "V1 absolute", "no-odl": "V2 no-odl", "no-reg": "V3 no-reg", "full": "V4 full (ResWM)",
+         "sac absolute": "pixel SAC", "sac full": "pixel SAC + ResWM", "deepmdp absolute": "DeepMDP",
+         "deepmdp full": "DeepMDP + ResWM", "rad absolute": "RAD", "rad full": "RAD + ResWM"}
+
+# The paper's headline table at 100K env steps (mean ± std over 5 seeds), by task.
+PAPER_100K = {
+    "dmc/cartpole-swingup": ("237 ± 49", "476 ± 42", "389 ± 44", "526 ± 59", "694 ± 28", "813 ± 36"),
+    "dmc/reacher-easy": ("239 ± 183", "489 ± 152", "471 ± 173", "596 ± 132", "734 ± 87", "894 ± 32"),
+    "dmc/cheetah-run": ("118 ± 13", "314 ± 17", "306 ± 25", "413 ± 29", "364 ± 38", "498 ± 49"),
+    "dmc/walker-walk": ("95 ± 19", "386 ± 26", "384 ± 197", "572 ± 68", "552 ± 87", "714 ± 57"),
+    "dmc/finger-spin": ("230 ± 194", "493 ± 112", "509 ± 72", "706 ± 113", "813 ± 65", "928 ± 86"),
+    "dmc/ball_in_cup-catch": ("85 ± 130", "276 ± 68", "704 ± 24", "743 ± 9", "825 ± 49", "865 ± 57"),
+}
+PAPER_COLUMNS = ("sac absolute", "sac full", "deepmdp absolute", "deepmdp full", "rad absolute", "rad full")
 
 
-def load_runs(root: pathlib.Path) -> dict:
-    """{env: {variant: [run, ...]}} for every finished run folder below ``root``."""
+def load_runs(root: pathlib.Path, partial: bool = False) -> dict:
+    """{env: {label: [run, ...]}} for every finished run folder below ``root`` (with
+    ``partial``, unfinished ones too). A label is the variant, with the agent before it
+    for the plug-in agents ("rad full")."""
     runs = defaultdict(lambda: defaultdict(list))
-    for summary_path in sorted(root.rglob("summary.json")):
-        folder = summary_path.parent
-        summary = json.loads(summary_path.read_text())
-        rows = [json.loads(line) for line in (folder / "metrics.jsonl").read_text().splitlines() if line]
+    for spec_path in sorted(root.rglob("run.json")):
+        folder = spec_path.parent
+        done = (folder / "summary.json").exists()
+        if not (done or partial) or not (folder / "metrics.jsonl").exists():
+            continue
+        spec = json.loads(spec_path.read_text())
+        summary = json.loads((folder / "summary.json").read_text()) if done else None
+        rows = []
+        for line in (folder / "metrics.jsonl").read_text().splitlines():
+            try:
+                rows.append(json.loads(line))
+            except ValueError:  # a line a running run is writing
+                break
         evals = [r for r in rows if r["type"] == "eval"]
+        if not evals:
+            continue
         random = next((r["mean"] for r in rows if r["type"] == "random"), float("nan"))
         resumes = [r["env_steps"] for r in rows if r["type"] == "resume"]
-        env = summary["env"] + "".join(f" {k}={v}" for k, v in sorted(summary.get("env_args", {}).items()))
-        runs[env][summary["variant"]].append({"summary": summary, "evals": evals, "random": random, "resumes": resumes})
+        env = spec["env"] + "".join(f" {k}={v}" for k, v in sorted(spec.get("env_args", {}).items()))
+        agent = spec.get("agent", "dreamer")
+        label = spec["variant"] if agent == "dreamer" else f"{agent} {spec['variant']}"
+        runs[env][label].append({"summary": summary, "spec": spec, "evals": evals, "random": random,
+                                 "resumes": resumes})
     return runs
 
 
 def _variants(variants) -> list[str]:
     """In the paper's order, unknown names last."""
     return sorted(variants, key=lambda v: list(ORDER).index(v) if v in ORDER else len(ORDER))
+
+
+def at_budget(run: dict, budget: int) -> float | None:
+    """The eval return at ``budget`` env steps (the last eval at or before it), if the run got there."""
+    evals = [e for e in run["evals"] if e["env_steps"] <= budget]
+    reached = run["evals"][-1]["env_steps"] >= budget
+    return evals[-1]["return_mean"] if evals and reached else None
 
 
 def _stat(values, digits: int = 1) -> str:
@@ -97,10 +134,29 @@ def traces(env: str, by_variant: dict, path: pathlib.Path) -> None:
     _save(fig, path)
 
 
-def table(runs: dict) -> str:
+def budget_table(runs: dict, budgets: list[int]) -> list[str]:
+    lines = ["### Evaluation return at fixed budgets (the last evaluation at or before each; mean ± std over "
+             "seeds, – where no run got there)", "",
+             "| task | agent | seeds | " + " | ".join(f"{b // 1000}K" for b in budgets) + " | paper, 100K |",
+             "|---|---|---:|" + "---:|" * (len(budgets) + 1)]
+    for e in sorted(runs):
+        paper = dict(zip(PAPER_COLUMNS, PAPER_100K.get(e.split(" ")[0], ()), strict=False))
+        for v in _variants(runs[e]):
+            cells = []
+            for b in budgets:
+                values = [x for x in (at_budget(r, b) for r in runs[e][v]) if x is not None]
+                cells.append(_stat(values) + (f" ({len(values)})" if len(values) < len(runs[e][v]) else "")
+                             if values else "–")
+            lines.append(f"| {e} | {ORDER.get(v, v)} | {len(runs[e][v])} | " + " | ".join(cells)
+                         + f" | {paper.get(v, '–')} |")
+    return lines + [""]
+
+
+def table(runs: dict, budgets: list[int] = ()) -> str:
     envs = sorted(runs)
     variants = _variants({v for e in envs for v in runs[e]})
-    lines = ["### Final evaluation return (mean ± std over seeds)", "",
+    lines = budget_table(runs, list(budgets)) if budgets else []
+    lines += ["### Final evaluation return (mean ± std over seeds)", "",
              "| variant | " + " | ".join(envs) + " |", "|---|" + "---:|" * len(envs)]
     for v in variants:
         cells = [_stat([r["evals"][-1]["return_mean"] for r in runs[e][v]]) if v in runs[e] else "–" for e in envs]
@@ -125,10 +181,12 @@ def main(argv: list[str] | None = None) -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("root", help="an experiment folder (runs/NAME)")
     p.add_argument("--out", help="where to write (default: ROOT/report)")
+    p.add_argument("--budgets", default="25000,50000,100000", help="env steps, comma-separated")
+    p.add_argument("--partial", action="store_true", help="runs still going count too, up to where they are")
     args = p.parse_args(argv)
     root = pathlib.Path(args.root)
     out = pathlib.Path(args.out) if args.out else root / "report"
-    runs = load_runs(root)
+    runs = load_runs(root, args.partial)
     if not runs:
         raise SystemExit(f"no finished run (summary.json) below {root}")
     out.mkdir(parents=True, exist_ok=True)
@@ -136,7 +194,7 @@ def main(argv: list[str] | None = None) -> int:
         slug = env.replace("/", "-").replace(" ", "_")
         curves(env, by_variant, out / f"curves-{slug}.png")
         traces(env, by_variant, out / f"traces-{slug}.png")
-    text = table(runs)
+    text = table(runs, [int(b) for b in args.budgets.split(",") if b])
     (out / "table.md").write_text(text)
     print(text)
     print(f"figures and table in {out}")
