@@ -154,6 +154,15 @@ pub struct SacParts {
 }
 
 impl Config {
+    /// Observations before o_t the agent looks at: o_{t−1} for the ODL, a frame stack's
+    /// k − 1 and the stack at t−1 for the plug-in agents.
+    pub fn look_back(&self) -> usize {
+        match self.agent {
+            AgentKind::Dreamer => 1,
+            AgentKind::Sac | AgentKind::Rad | AgentKind::Deepmdp => self.sac.frame_stack,
+        }
+    }
+
     pub fn sac_parts(&self) -> SacParts {
         let (v, s) = (self.model.variant, &self.sac);
         let residual = s.residual.unwrap_or(v.residual_actions());

@@ -7,7 +7,7 @@ use std::sync::{Arc, Mutex, OnceLock};
 
 use crate::learn::replay::log::{Record, Steps};
 use crate::learn::replay::writer::LogWriter;
-use crate::learn::replay::{Episode, EpisodeBuilder, Frames, Replay};
+use crate::learn::replay::{Carried, Episode, EpisodeBuilder, Frames, Replay};
 use crate::spec::{ObsSpec, RawObs};
 use crate::stats::Stats;
 
@@ -15,6 +15,8 @@ pub struct Recorder {
     episode: EpisodeBuilder,
     obs: ObsSpec,
     max_steps: usize,
+    /// Observations a chunk carries from the one before it (what the agent looks back).
+    carry_frames: usize,
     /// Names the episode's records in the replay log.
     key: u64,
     /// Steps already handed to the log as parts.
@@ -39,14 +41,25 @@ fn new_key() -> u64 {
 }
 
 impl Recorder {
-    pub fn new(obs: &ObsSpec, max_steps: usize) -> Self {
-        Recorder { episode: EpisodeBuilder::new(obs), obs: obs.clone(), max_steps, key: new_key(), flushed: 0 }
+    pub fn new(obs: &ObsSpec, max_steps: usize, carry_frames: usize) -> Self {
+        Recorder {
+            episode: EpisodeBuilder::new(obs),
+            obs: obs.clone(),
+            max_steps,
+            carry_frames,
+            key: new_key(),
+            flushed: 0,
+        }
     }
 
     /// `o_t` and what was chosen at it. An episode at its maximum length is cut here: the
-    /// chunk returned ends in `o_t`, and the next chunk starts at it.
+    /// chunk returned ends in `o_t`, and the next chunk starts at it, carrying the
+    /// observations, action and input before it (as acting carried them).
     pub fn step(&mut self, obs: Frames, action: &[f32], input: &[f32]) -> Option<Finished> {
-        let chunk = (self.episode.len() >= self.max_steps).then(|| self.finish(obs.clone(), false, true));
+        let chunk = (self.episode.len() >= self.max_steps).then(|| {
+            let next = self.episode.continued(&self.obs, self.carry_frames);
+            self.finish_into(next, obs.clone(), false, true)
+        });
         self.episode.push_step(&obs, action, input);
         chunk
     }
@@ -56,19 +69,25 @@ impl Recorder {
         self.episode.push_reward(reward);
     }
 
-    /// The steps since the last part, once there are `every` of them.
-    pub fn part(&mut self, every: usize) -> Option<(u64, Steps)> {
+    /// The steps since the last part, once there are `every` of them; the first part of
+    /// a chunk also carries what came before it.
+    pub fn part(&mut self, every: usize) -> Option<(u64, Steps, Option<Carried>)> {
         let n = self.episode.len();
         (n - self.flushed >= every).then(|| {
             let steps = self.episode.steps_from(self.flushed);
+            let carried = if self.flushed == 0 { self.episode.carried().cloned() } else { None };
             self.flushed = n;
-            (self.key, steps)
+            (self.key, steps, carried)
         })
     }
 
     /// The episode, ended by `final_obs`; the next one starts empty.
     pub fn finish(&mut self, final_obs: Frames, terminated: bool, truncated: bool) -> Finished {
-        let ep = std::mem::replace(&mut self.episode, EpisodeBuilder::new(&self.obs));
+        self.finish_into(EpisodeBuilder::new(&self.obs), final_obs, terminated, truncated)
+    }
+
+    fn finish_into(&mut self, next: EpisodeBuilder, final_obs: Frames, terminated: bool, truncated: bool) -> Finished {
+        let ep = std::mem::replace(&mut self.episode, next);
         let done =
             Finished { episode: ep.finish(final_obs, terminated, truncated), key: self.key, flushed: self.flushed };
         (self.key, self.flushed) = (new_key(), 0);
@@ -113,6 +132,7 @@ impl Store {
                 last: ep.last_obs(),
                 terminated: ep.terminated,
                 truncated: ep.truncated,
+                carried: if done.flushed == 0 { ep.carried.clone() } else { None },
             });
         }
         let mut replay = self.replay.lock().expect("replay lock");
@@ -121,9 +141,9 @@ impl Store {
     }
 
     /// An open episode's steps since its last part.
-    pub fn add_part(&self, key: u64, steps: Steps) {
+    pub fn add_part(&self, key: u64, steps: Steps, carried: Option<Carried>) {
         if let Some(log) = &self.log {
-            log.send(Record::Part { key, ingested: self.steps_ingested(), steps });
+            log.send(Record::Part { key, ingested: self.steps_ingested(), steps, carried });
         }
     }
 
@@ -159,7 +179,7 @@ mod tests {
 
     #[test]
     fn long_episodes_are_cut_into_truncated_chunks_that_share_a_frame() {
-        let mut r = Recorder::new(&ObsSpec::Vector { dim: 1 }, 3);
+        let mut r = Recorder::new(&ObsSpec::Vector { dim: 1 }, 3, 1);
         let mut chunks = vec![];
         for t in 0..8 {
             chunks.extend(step(&mut r, t));
@@ -178,5 +198,52 @@ mod tests {
         assert!(chunks.iter().all(|c| c.truncated && !c.terminated && c.len() == 3));
         assert_eq!(chunks[1].rewards, vec![3.0, 4.0, 5.0]);
         assert!(ep.terminated && ep.len() == 2);
+    }
+
+    /// Acting carries a_{t−1}, u_{t−1} and o_{t−1} across a chunk boundary; replay must
+    /// give the next chunk's first step the same, not an episode start's zeros.
+    #[test]
+    fn a_chunk_starts_with_what_acting_carried_into_it() {
+        use crate::learn::replay::stacks::{stack, transitions};
+        use crate::learn::replay::{assemble, Carried};
+        use crate::spec::{ActionSpace, EnvSpec};
+        use std::sync::Arc;
+        // a_t = t/10 + 0.05, u_t = -a_t, o_t = t; chunks of 3 steps; 3 frames looked back.
+        let mut r = Recorder::new(&ObsSpec::Vector { dim: 1 }, 3, 3);
+        let mut chunks = vec![];
+        for t in 0..8 {
+            let a = t as f32 / 10.0 + 0.05;
+            chunks.extend(r.step(Frames::F32(vec![t as f32]), &[a], &[-a]).map(|f| f.episode));
+            r.reward(t as f32);
+        }
+        assert_eq!(chunks[0].carried, None, "an episode's real start carries nothing");
+        let second = &chunks[1];
+        assert_eq!(
+            second.carried,
+            Some(Carried { obs: Frames::F32(vec![0.0, 1.0, 2.0]), action: vec![0.25], input: vec![-0.25] })
+        );
+        let spec =
+            EnvSpec { obs: ObsSpec::Vector { dim: 1 }, action: ActionSpace::Box { low: vec![-1.0], high: vec![1.0] } };
+        let b = assemble(&[(Arc::new(second.clone()), 0)], 2, &spec, tch::Device::Cpu);
+        let first = |t: &tch::Tensor| -> Vec<f32> { t.narrow(1, 0, 1).reshape([-1]).try_into().unwrap() };
+        assert_eq!(first(&b.prev_obs), vec![2.0], "o_{{-1}} of the chunk is o_2");
+        assert_eq!(first(&b.prev_action), vec![0.25]);
+        assert_eq!(first(&b.prev_input), vec![-0.25]);
+        assert_eq!(first(&b.is_first), vec![0.0]);
+        // The plug-in agents' stacks reach back into the carried frames too.
+        let pixels = |e: &Episode| {
+            let to_u8 = |f: &Frames| match f {
+                Frames::F32(v) => Frames::U8(v.iter().map(|x| *x as u8).collect()),
+                Frames::U8(v) => Frames::U8(v.clone()),
+            };
+            let carried = e.carried.as_ref().map(|c| Carried { obs: to_u8(&c.obs), ..c.clone() });
+            Episode { obs: to_u8(&e.obs), carried, ..e.clone() }
+        };
+        let px = ObsSpec::Pixels { height: 1, width: 1, channels: 1 };
+        let s = transitions(&[(Arc::new(pixels(second)), 0)], 3, &px, tch::Device::Cpu);
+        let values = |t: tch::Tensor| -> Vec<i64> { t.to_kind(tch::Kind::Int64).reshape([-1]).try_into().unwrap() };
+        assert_eq!(values(stack(&s.frames, 1, 3)), vec![1, 2, 3], "the stack at the chunk's first step");
+        assert_eq!(values(stack(&s.frames, 0, 3)), vec![0, 1, 2], "and at the step before it");
+        assert_eq!(Vec::<f32>::try_from(s.prev_action.reshape([-1])).unwrap(), vec![0.25]);
     }
 }

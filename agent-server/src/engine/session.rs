@@ -181,7 +181,8 @@ impl<A: Agent> Engine<A> {
                  close one, or wait for idle ones to be reclaimed"
             )));
         }
-        let recorder = (!eval).then(|| Recorder::new(&spec.obs, self.cfg.replay.max_episode_steps));
+        let (max_steps, look_back) = (self.cfg.replay.max_episode_steps, self.cfg.look_back());
+        let recorder = (!eval).then(|| Recorder::new(&spec.obs, max_steps, look_back));
         let id = self.sessions.open(eval, recorder, opener);
         self.store.count_sessions(self.sessions.len());
         Ok((id, spec))
@@ -284,8 +285,8 @@ impl<A: Agent> Engine<A> {
                 }
             }
         }
-        for (key, steps) in parts {
-            self.store.add_part(key, steps);
+        for (key, steps, carried) in parts {
+            self.store.add_part(key, steps, carried);
         }
         for episode in finished {
             self.store.add(episode);

@@ -148,6 +148,7 @@ pub(crate) mod tests {
                     rewards,
                     terminated: false,
                     truncated: true,
+                    carried: None,
                 };
                 (std::sync::Arc::new(ep), 0)
             })
@@ -214,6 +215,7 @@ pub(crate) mod tests {
                     rewards: vec![0.0; 8],
                     terminated: false,
                     truncated: true,
+                    carried: None,
                 };
                 (std::sync::Arc::new(ep), 0)
             })
@@ -337,6 +339,7 @@ pub(crate) mod tests {
             rewards: (0..8).map(|t| t as f32).collect(),
             terminated: true,
             truncated: false,
+            carried: None,
         };
         let batch = assemble(&[(std::sync::Arc::new(ep), 0)], 8, &spec, Device::Cpu);
         for _ in 0..3 {

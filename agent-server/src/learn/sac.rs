@@ -238,6 +238,7 @@ mod tests {
                     rewards,
                     terminated: false,
                     truncated: true,
+                    carried: None,
                 };
                 (Arc::new(ep), (uniform().abs() * (len - 1) as f32) as usize)
             })

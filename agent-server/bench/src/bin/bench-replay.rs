@@ -143,7 +143,7 @@ fn log(dir: &std::path::Path, steps: usize, ep_len: usize, frames: &[Frames], le
                 inputs: vec![0.1; 6 * n],
                 rewards: vec![1.0; n],
             };
-            log.append(&Record::Part { key, ingested: (written + first + n) as u64, steps })?;
+            log.append(&Record::Part { key, ingested: (written + first + n) as u64, steps, carried: None })?;
         }
         let tail =
             Steps { first: ep_len as u32, obs: Frames::U8(vec![]), actions: vec![], inputs: vec![], rewards: vec![] };
@@ -156,6 +156,7 @@ fn log(dir: &std::path::Path, steps: usize, ep_len: usize, frames: &[Frames], le
             last,
             terminated: false,
             truncated: true,
+            carried: None,
         })?;
         written += ep_len;
     }

@@ -62,6 +62,7 @@ fn main() -> anyhow::Result<()> {
                 rewards: vec![0.5; len],
                 terminated: false,
                 truncated: true,
+                carried: None,
             });
             let b = cfg.sac.batch_size;
             let picks: Vec<_> = (0..b).map(|_| (ep.clone(), rng.below(len as u64) as usize)).collect();

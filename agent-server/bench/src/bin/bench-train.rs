@@ -80,6 +80,7 @@ fn episode(spec: &EnvSpec, len: usize, rng: &mut Rng) -> Episode {
         rewards: (0..len).map(|_| rng.below(100) as f32 / 100.0).collect(),
         terminated: false,
         truncated: true,
+        carried: None,
     }
 }
 

@@ -40,10 +40,15 @@ pub fn assemble(picks: &[(Arc<Episode>, usize)], len: usize, spec: &EnvSpec, dev
         (Vec::with_capacity(cap), Vec::with_capacity(cap), Vec::with_capacity(cap), Vec::with_capacity(cap));
     let (zeros_a, zeros_u) = (vec![0f32; a], vec![0f32; u]);
     for (ep, start) in picks {
-        // Frames start-1 ..= start+len-1, the one before an episode's start repeated.
+        // Frames start-1 ..= start+len-1. Before an episode's start, the first frame is
+        // repeated; before a chunk's, the frame acting carried.
+        let before = ep.carried.as_ref().filter(|c| c.frames(n) > 0);
         for t in (*start as isize - 1)..(*start + len) as isize {
-            let t = t.max(0) as usize;
-            match (&mut frames, &ep.obs) {
+            let (src, t) = match (t, before) {
+                (-1, Some(c)) => (&c.obs, c.frames(n) - 1),
+                (t, _) => (&ep.obs, t.max(0) as usize),
+            };
+            match (&mut frames, src) {
                 (Frames::U8(dst), Frames::U8(src)) => dst.extend_from_slice(&src[t * n..(t + 1) * n]),
                 (Frames::F32(dst), Frames::F32(src)) => dst.extend_from_slice(&src[t * n..(t + 1) * n]),
                 _ => unreachable!("replay holds the spec's dtype"),
@@ -52,8 +57,16 @@ pub fn assemble(picks: &[(Arc<Episode>, usize)], len: usize, spec: &EnvSpec, dev
         for t in *start..start + len {
             let row = |v: &[f32], i: usize, w: usize| v[i * w..(i + 1) * w].to_vec();
             if t == 0 {
-                prev_input.extend_from_slice(&zeros_u);
-                prev_action.extend_from_slice(&zeros_a);
+                match &ep.carried {
+                    Some(c) => {
+                        prev_input.extend_from_slice(&c.input);
+                        prev_action.extend_from_slice(&c.action);
+                    }
+                    None => {
+                        prev_input.extend_from_slice(&zeros_u);
+                        prev_action.extend_from_slice(&zeros_a);
+                    }
+                }
             } else {
                 prev_input.extend(row(&ep.inputs, t - 1, u));
                 prev_action.extend(row(&ep.actions, t - 1, a));
@@ -71,7 +84,8 @@ pub fn assemble(picks: &[(Arc<Episode>, usize)], len: usize, spec: &EnvSpec, dev
                 valid.push(0f32);
                 cont.push(if ep.terminated { 0f32 } else { 1f32 });
             }
-            is_first.push(if t == 0 { 1f32 } else { 0f32 });
+            // A chunk that continues an episode does not begin one.
+            is_first.push(if t == 0 && ep.carried.is_none() { 1f32 } else { 0f32 });
         }
     }
     let (bl, l1) = (b as i64, len as i64 + 1);

@@ -15,6 +15,26 @@ pub struct Episode {
     pub rewards: Vec<f32>,
     pub terminated: bool,
     pub truncated: bool,
+    /// For a chunk that continues a longer episode, what acting carried into its first
+    /// step; `None` at an episode's real start (where `a_{−1} = 0`, `o_{−1} = o_0`).
+    pub carried: Option<Carried>,
+}
+
+/// What came before a chunk's first step: the last observations (oldest first, as many
+/// as the agent looks back: one for the ODL's `o_{−1}`, a frame stack's worth for the
+/// plug-in agents), `a_{−1}` and `u_{−1}`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Carried {
+    pub obs: Frames,
+    pub action: Vec<f32>,
+    pub input: Vec<f32>,
+}
+
+impl Carried {
+    /// Observations it holds, of `per` values each.
+    pub fn frames(&self, per: usize) -> usize {
+        self.obs.len().checked_div(per).unwrap_or(0)
+    }
 }
 
 impl Episode {
@@ -27,7 +47,8 @@ impl Episode {
     }
 
     pub fn bytes(&self) -> usize {
-        self.obs.bytes() + 4 * (self.actions.len() + self.inputs.len() + self.rewards.len())
+        let carried = self.carried.as_ref().map_or(0, |c| c.obs.bytes() + 4 * (c.action.len() + c.input.len()));
+        self.obs.bytes() + 4 * (self.actions.len() + self.inputs.len() + self.rewards.len()) + carried
     }
 
     /// Values one step holds of observation, action and input.
@@ -57,11 +78,37 @@ pub struct EpisodeBuilder {
     rewards: Vec<f32>,
     /// Observations pushed (one per Act).
     steps: usize,
+    carried: Option<Carried>,
 }
 
 impl EpisodeBuilder {
     pub fn new(obs: &ObsSpec) -> Self {
-        EpisodeBuilder { obs: Frames::empty_for(obs), actions: vec![], inputs: vec![], rewards: vec![], steps: 0 }
+        EpisodeBuilder {
+            obs: Frames::empty_for(obs),
+            actions: vec![],
+            inputs: vec![],
+            rewards: vec![],
+            steps: 0,
+            carried: None,
+        }
+    }
+
+    /// The next chunk of this episode, starting where this one is: it carries the last
+    /// `frames` observations pushed, and the last action and input.
+    pub fn continued(&self, obs: &ObsSpec, frames: usize) -> Self {
+        let n = self.steps;
+        let per = |len: usize| len.checked_div(n).unwrap_or(0);
+        let (o, a, u) = (per(self.obs.len()), per(self.actions.len()), per(self.inputs.len()));
+        let carried = (n > 0).then(|| Carried {
+            obs: frames_slice(&self.obs, n.saturating_sub(frames) * o, n * o),
+            action: self.actions[(n - 1) * a..n * a].to_vec(),
+            input: self.inputs[(n - 1) * u..n * u].to_vec(),
+        });
+        EpisodeBuilder { carried, ..EpisodeBuilder::new(obs) }
+    }
+
+    pub fn carried(&self) -> Option<&Carried> {
+        self.carried.as_ref()
     }
 
     /// `o_t` and what was chosen at it.
@@ -132,6 +179,7 @@ impl EpisodeBuilder {
             rewards: self.rewards,
             terminated,
             truncated,
+            carried: self.carried,
         }
     }
 }

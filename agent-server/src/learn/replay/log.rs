@@ -26,7 +26,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 
-use super::{Episode, Frames};
+use super::{Carried, Episode, Frames};
 
 /// A segment is closed and a new one begun past this size.
 const SEGMENT_BYTES: u64 = 64 << 20;
@@ -71,13 +71,23 @@ impl Steps {
 }
 
 #[derive(Debug, Clone, PartialEq)]
+/// An episode's first record (its steps start at 0) holds what a chunk carried, if any.
 pub enum Record {
-    /// Steps of an episode still open.
-    Part { key: u64, ingested: u64, steps: Steps },
+    /// Steps of an open episode.
+    Part { key: u64, ingested: u64, steps: Steps, carried: Option<Carried> },
     /// The episode's last steps (those no part holds), its length (it may be shorter
     /// than what the parts hold: a session that closes keeps only complete transitions),
     /// and its final observation `o_len`.
-    End { key: u64, ingested: u64, steps: Steps, len: u32, last: Frames, terminated: bool, truncated: bool },
+    End {
+        key: u64,
+        ingested: u64,
+        steps: Steps,
+        len: u32,
+        last: Frames,
+        terminated: bool,
+        truncated: bool,
+        carried: Option<Carried>,
+    },
 }
 
 /// The append side, owned by the acting thread.
@@ -286,7 +296,7 @@ fn frame(bytes: &[u8]) -> Result<(&[u8], usize), String> {
 /// Joins parts into episodes.
 #[derive(Default)]
 struct Assembler {
-    open: HashMap<u64, (u64, Steps)>,
+    open: HashMap<u64, (u64, Steps, Option<Carried>)>,
     /// Keys in the order they were first seen, for the episodes left open.
     order: Vec<u64>,
     episodes: Vec<Episode>,
@@ -297,24 +307,24 @@ struct Assembler {
 impl Assembler {
     /// Takes a record; returns the transitions it holds.
     fn add(&mut self, record: Record) -> u64 {
-        let (key, ingested, steps) = match &record {
-            Record::Part { key, ingested, steps } | Record::End { key, ingested, steps, .. } => {
-                (*key, *ingested, steps)
+        let (key, ingested, steps, carried) = match &record {
+            Record::Part { key, ingested, steps, carried } | Record::End { key, ingested, steps, carried, .. } => {
+                (*key, *ingested, steps, carried)
             }
         };
         self.ingested = self.ingested.max(ingested);
         let n = steps.rewards.len() as u64;
         let joined = match self.open.remove(&key) {
-            Some((seq, mut so_far)) if so_far.first + so_far.rewards.len() as u32 == steps.first => {
+            Some((seq, mut so_far, before)) if so_far.first + so_far.rewards.len() as u32 == steps.first => {
                 so_far.obs.extend(&steps.obs);
                 so_far.actions.extend_from_slice(&steps.actions);
                 so_far.inputs.extend_from_slice(&steps.inputs);
                 so_far.rewards.extend_from_slice(&steps.rewards);
-                Some((seq, so_far))
+                Some((seq, so_far, before))
             }
             None if steps.first == 0 => {
                 self.order.push(key);
-                Some((self.order.len() as u64, steps.clone()))
+                Some((self.order.len() as u64, steps.clone(), carried.clone()))
             }
             // Its start was in a segment deleted since (evicted): the rest is dropped too.
             _ => None,
@@ -323,8 +333,8 @@ impl Assembler {
             (Record::Part { .. }, Some(joined)) => {
                 self.open.insert(key, joined);
             }
-            (Record::End { len, last, terminated, truncated, .. }, Some((_, s))) => {
-                if let Some(ep) = episode(s, len as usize, last, terminated, truncated) {
+            (Record::End { len, last, terminated, truncated, .. }, Some((_, s, carried))) => {
+                if let Some(ep) = episode(s, len as usize, last, terminated, truncated, carried) {
                     self.episodes.push(ep);
                 }
             }
@@ -336,16 +346,16 @@ impl Assembler {
     /// Episodes left open (their server died) keep their complete transitions: the last
     /// step's next observation never came, so that step goes.
     fn finish(mut self) -> Loaded {
-        let mut open: Vec<(u64, Steps)> = self.open.into_values().collect();
-        open.sort_by_key(|(seq, _)| *seq);
-        for (_, s) in open {
+        let mut open: Vec<(u64, Steps, Option<Carried>)> = self.open.into_values().collect();
+        open.sort_by_key(|(seq, _, _)| *seq);
+        for (_, s, carried) in open {
             let n = s.rewards.len();
             if n < 2 {
                 continue;
             }
             let per = s.obs.len() / n;
             let last = frames_slice(&s.obs, (n - 1) * per, n * per);
-            if let Some(ep) = episode(s, n - 1, last, false, true) {
+            if let Some(ep) = episode(s, n - 1, last, false, true, carried) {
                 self.episodes.push(ep);
             }
         }
@@ -354,7 +364,14 @@ impl Assembler {
 }
 
 /// Steps 0..len of `s` and the final observation, as an episode.
-fn episode(s: Steps, len: usize, last: Frames, terminated: bool, truncated: bool) -> Option<Episode> {
+fn episode(
+    s: Steps,
+    len: usize,
+    last: Frames,
+    terminated: bool,
+    truncated: bool,
+    carried: Option<Carried>,
+) -> Option<Episode> {
     let n = s.rewards.len();
     if len == 0 || len > n {
         return None;
@@ -363,7 +380,8 @@ fn episode(s: Steps, len: usize, last: Frames, terminated: bool, truncated: bool
     let mut obs = s.obs;
     obs.truncate(len * o);
     obs.extend(&last);
-    let mut ep = Episode { obs, actions: s.actions, inputs: s.inputs, rewards: s.rewards, terminated, truncated };
+    let mut ep =
+        Episode { obs, actions: s.actions, inputs: s.inputs, rewards: s.rewards, terminated, truncated, carried };
     ep.actions.truncate(len * a);
     ep.inputs.truncate(len * u);
     ep.rewards.truncate(len);
@@ -380,9 +398,9 @@ pub fn frames_slice(frames: &Frames, from: usize, to: usize) -> Frames {
 
 fn encode(record: &Record, zstd_level: i32) -> Result<Vec<u8>> {
     let mut out = Vec::new();
-    let (kind, key, ingested, steps) = match record {
-        Record::Part { key, ingested, steps } => (1u8, key, ingested, steps),
-        Record::End { key, ingested, steps, .. } => (2u8, key, ingested, steps),
+    let (kind, key, ingested, steps, carried) = match record {
+        Record::Part { key, ingested, steps, carried } => (1u8, key, ingested, steps, carried),
+        Record::End { key, ingested, steps, carried, .. } => (2u8, key, ingested, steps, carried),
     };
     out.push(kind);
     out.extend_from_slice(&key.to_le_bytes());
@@ -397,6 +415,13 @@ fn encode(record: &Record, zstd_level: i32) -> Result<Vec<u8>> {
         put_frames(&mut out, last, zstd_level)?;
         out.push(*terminated as u8);
         out.push(*truncated as u8);
+    }
+    // Last, so that records written before it existed still decode (as carrying nothing).
+    if let Some(c) = carried {
+        out.push(1);
+        put_frames(&mut out, &c.obs, zstd_level)?;
+        put_floats(&mut out, &c.action);
+        put_floats(&mut out, &c.input);
     }
     Ok(out)
 }
@@ -495,14 +520,27 @@ fn decode(payload: &[u8]) -> Result<Record> {
         bail!("its steps have uneven lengths");
     }
     let steps = Steps { first, obs, actions, inputs, rewards };
-    let record = match kind {
-        1 => Record::Part { key, ingested, steps },
+    let end = match kind {
+        1 => None,
         2 => {
             let (len, last) = (r.u32()?, r.frames()?);
-            let (terminated, truncated) = (r.u8()? != 0, r.u8()? != 0);
-            Record::End { key, ingested, steps, len, last, terminated, truncated }
+            Some((len, last, r.u8()? != 0, r.u8()? != 0))
         }
         k => bail!("unknown record kind {k}"),
+    };
+    let carried = match r.0.first() {
+        None => None,
+        Some(1) => {
+            r.u8()?;
+            Some(Carried { obs: r.frames()?, action: r.floats()?, input: r.floats()? })
+        }
+        Some(k) => bail!("unknown trailer {k}"),
+    };
+    let record = match end {
+        None => Record::Part { key, ingested, steps, carried },
+        Some((len, last, terminated, truncated)) => {
+            Record::End { key, ingested, steps, len, last, terminated, truncated, carried }
+        }
     };
     if !r.0.is_empty() {
         bail!("{} bytes after its end", r.0.len());
@@ -545,6 +583,7 @@ mod tests {
             last: obs(len),
             terminated: true,
             truncated: false,
+            carried: None,
         }
     }
 
@@ -555,12 +594,12 @@ mod tests {
         assert!(loaded.episodes.is_empty());
         // Episode 1 in two parts and an end; episode 2 whole; episode 3 left open (its
         // server dies); episode 4 closed mid-way: its end keeps 4 of the 6 steps parts hold.
-        log.append(&Record::Part { key: 1, ingested: 3, steps: steps(0, 3) }).unwrap();
-        log.append(&Record::Part { key: 3, ingested: 4, steps: steps(0, 5) }).unwrap();
-        log.append(&Record::Part { key: 1, ingested: 6, steps: steps(3, 3) }).unwrap();
+        log.append(&Record::Part { key: 1, ingested: 3, steps: steps(0, 3), carried: None }).unwrap();
+        log.append(&Record::Part { key: 3, ingested: 4, steps: steps(0, 5), carried: None }).unwrap();
+        log.append(&Record::Part { key: 1, ingested: 6, steps: steps(3, 3), carried: None }).unwrap();
         log.append(&end(2, 0, 4, 4)).unwrap();
         log.append(&end(1, 6, 2, 8)).unwrap();
-        log.append(&Record::Part { key: 4, ingested: 20, steps: steps(0, 6) }).unwrap();
+        log.append(&Record::Part { key: 4, ingested: 20, steps: steps(0, 6), carried: None }).unwrap();
         log.append(&Record::End {
             key: 4,
             ingested: 21,
@@ -569,6 +608,7 @@ mod tests {
             last: obs(4),
             terminated: false,
             truncated: true,
+            carried: None,
         })
         .unwrap();
         drop(log);
@@ -612,6 +652,22 @@ mod tests {
         let (_, flipped) = ReplayLog::open(&d, 1_000_000, 1).unwrap();
         assert!(flipped.episodes.is_empty());
         assert!(flipped.dropped[0].contains("checksum"), "{:?}", flipped.dropped);
+        std::fs::remove_dir_all(&d).unwrap();
+    }
+
+    #[test]
+    fn a_chunk_comes_back_with_what_it_carried_from_the_chunk_before() {
+        let d = dir("carried");
+        let (mut log, _) = ReplayLog::open(&d, 1_000_000, 1).unwrap();
+        let carried = Some(Carried { obs: obs(9), action: vec![0.9], input: vec![0.8] });
+        log.append(&Record::Part { key: 5, ingested: 3, steps: steps(0, 3), carried: carried.clone() }).unwrap();
+        log.append(&end(5, 3, 1, 4)).unwrap();
+        // Left open when its server died: kept up to its last complete transition, still carrying.
+        log.append(&Record::Part { key: 6, ingested: 9, steps: steps(0, 3), carried: carried.clone() }).unwrap();
+        drop(log);
+        let (_, loaded) = ReplayLog::open(&d, 1_000_000, 1).unwrap();
+        let got: Vec<_> = loaded.episodes.iter().map(|e| (e.len(), e.carried.clone())).collect();
+        assert_eq!(got, vec![(4, carried.clone()), (2, carried)]);
         std::fs::remove_dir_all(&d).unwrap();
     }
 
@@ -670,7 +726,10 @@ mod tests {
             rewards: vec![1.0; 4],
         };
         let last = Frames::U8(vec![9; 1000]);
-        let record = Record::End { key: 1, ingested: 4, steps, len: 4, last, terminated: true, truncated: false };
+        // A chunk's first record, with what it carried from the chunk before.
+        let carried = Some(Carried { obs: Frames::U8(vec![3; 1000]), action: vec![0.25], input: vec![-0.5] });
+        let record =
+            Record::End { key: 1, ingested: 4, steps, len: 4, last, terminated: true, truncated: false, carried };
         let raw = encode(&record, 0).unwrap();
         let packed = encode(&record, 1).unwrap();
         assert!(packed.len() * 3 < raw.len(), "{} vs {}", packed.len(), raw.len());

@@ -11,7 +11,7 @@ use std::collections::VecDeque;
 use std::sync::Arc;
 
 pub use batch::{assemble, Batch};
-pub use episode::{Episode, EpisodeBuilder};
+pub use episode::{Carried, Episode, EpisodeBuilder};
 pub use frames::Frames;
 
 use crate::rng::Rng;
@@ -112,6 +112,7 @@ mod tests {
             rewards: (0..len).map(|t| t as f32).collect(),
             terminated,
             truncated: !terminated,
+            carried: None,
         }
     }
 

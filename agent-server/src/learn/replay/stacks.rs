@@ -7,7 +7,7 @@ use std::sync::Arc;
 
 use tch::{Device, Tensor};
 
-use super::{Episode, Frames};
+use super::{Carried, Episode, Frames};
 use crate::spec::ObsSpec;
 
 /// `k` stacked frames: frames `t−k ..= t+1` of each transition, [B, k+2, H, W, C] uint8,
@@ -39,12 +39,27 @@ pub fn transitions(picks: &[(Arc<Episode>, usize)], k: usize, obs: &ObsSpec, dev
     for (ep, t) in picks {
         let t = *t;
         let Frames::U8(src) = &ep.obs else { panic!("pixel episodes hold uint8 frames") };
+        // Before a chunk's first frame come the frames acting carried (the earliest of
+        // them repeated, where it carried fewer); before an episode's, its first frame.
+        let before = match &ep.carried {
+            Some(c @ Carried { obs: Frames::U8(v), .. }) if c.frames(n) > 0 => Some((v, c.frames(n))),
+            _ => None,
+        };
         for j in 0..k + 2 {
-            let i = (t + j).saturating_sub(k);
-            frames.extend_from_slice(&src[i * n..(i + 1) * n]);
+            let i = t as isize + j as isize - k as isize;
+            let frame = match (i, before) {
+                (i, _) if i >= 0 => &src[i as usize * n..(i as usize + 1) * n],
+                (i, Some((v, m))) => {
+                    let c = (m as isize + i).max(0) as usize;
+                    &v[c * n..(c + 1) * n]
+                }
+                (_, None) => &src[..n],
+            };
+            frames.extend_from_slice(frame);
         }
-        match t {
-            0 => prev_action.extend(std::iter::repeat_n(0f32, a)),
+        match (t, &ep.carried) {
+            (0, Some(c)) => prev_action.extend_from_slice(&c.action),
+            (0, None) => prev_action.extend(std::iter::repeat_n(0f32, a)),
             _ => prev_action.extend_from_slice(&ep.actions[(t - 1) * a..t * a]),
         }
         action.extend_from_slice(&ep.actions[t * a..(t + 1) * a]);
@@ -84,6 +99,7 @@ mod tests {
             rewards: (0..len).map(|t| t as f32).collect(),
             terminated,
             truncated: !terminated,
+            carried: None,
         })
     }
 

@@ -9,6 +9,7 @@ use std::sync::Arc;
 use std::thread::JoinHandle;
 
 use super::log::{Record, ReplayLog, Steps};
+use super::Carried;
 use crate::stats::Stats;
 
 /// Records waiting beyond this many bytes (a disk slower than acting, or hung) are
@@ -64,14 +65,14 @@ impl Drop for LogWriter {
 
 fn write_all(mut log: ReplayLog, rx: Receiver<Record>, queued: &AtomicU64, stats: &Stats) {
     // The steps of parts that failed, by episode key: they go out with its next record.
-    let mut unwritten: HashMap<u64, Steps> = HashMap::new();
+    let mut unwritten: HashMap<u64, (Steps, Option<Carried>)> = HashMap::new();
     for record in rx {
         queued.fetch_sub(bytes(&record), Ordering::Relaxed);
         let record = prepend(&mut unwritten, record);
         let result = log.append(&record);
         match (&result, record) {
-            (Err(_), Record::Part { key, steps, .. }) => {
-                unwritten.insert(key, steps);
+            (Err(_), Record::Part { key, steps, carried, .. }) => {
+                unwritten.insert(key, (steps, carried));
             }
             (Err(_), Record::End { .. }) => {}
             (Ok(()), _) => {}
@@ -80,16 +81,17 @@ fn write_all(mut log: ReplayLog, rx: Receiver<Record>, queued: &AtomicU64, stats
     }
 }
 
-/// `record` with the unwritten steps of its episode before its own.
-fn prepend(unwritten: &mut HashMap<u64, Steps>, mut record: Record) -> Record {
-    let (Record::Part { key, steps, .. } | Record::End { key, steps, .. }) = &mut record;
-    if let Some(mut before) = unwritten.remove(key) {
+/// `record` with the unwritten steps of its episode (and what they carried) before its own.
+fn prepend(unwritten: &mut HashMap<u64, (Steps, Option<Carried>)>, mut record: Record) -> Record {
+    let (Record::Part { key, steps, carried, .. } | Record::End { key, steps, carried, .. }) = &mut record;
+    if let Some((mut before, before_carried)) = unwritten.remove(key) {
         if before.first + before.rewards.len() as u32 == steps.first {
             before.obs.extend(&steps.obs);
             before.actions.extend_from_slice(&steps.actions);
             before.inputs.extend_from_slice(&steps.inputs);
             before.rewards.extend_from_slice(&steps.rewards);
             *steps = before;
+            *carried = before_carried;
         }
     }
     record
@@ -143,13 +145,14 @@ mod tests {
     #[test]
     fn a_failed_part_goes_out_with_the_next_record_of_its_episode() {
         let mut unwritten = HashMap::new();
-        unwritten.insert(7, steps(0, 5));
-        let record = prepend(&mut unwritten, Record::Part { key: 7, ingested: 9, steps: steps(5, 3) });
-        assert_eq!(record, Record::Part { key: 7, ingested: 9, steps: steps(0, 8) });
+        let carried = Some(Carried { obs: Frames::U8(vec![9]), action: vec![0.5], input: vec![0.5] });
+        unwritten.insert(7, (steps(0, 5), carried.clone()));
+        let record = prepend(&mut unwritten, Record::Part { key: 7, ingested: 9, steps: steps(5, 3), carried: None });
+        assert_eq!(record, Record::Part { key: 7, ingested: 9, steps: steps(0, 8), carried });
         assert!(unwritten.is_empty());
         // Another episode's record is left as it is.
-        unwritten.insert(7, steps(0, 5));
-        let other = Record::Part { key: 8, ingested: 9, steps: steps(5, 3) };
+        unwritten.insert(7, (steps(0, 5), None));
+        let other = Record::Part { key: 8, ingested: 9, steps: steps(5, 3), carried: None };
         assert_eq!(prepend(&mut unwritten, other.clone()), other);
     }
 }
