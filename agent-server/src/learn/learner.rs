@@ -112,7 +112,8 @@ pub(crate) fn ensure_finite(terms: &BTreeMap<String, f64>, what: &str) -> Result
 pub(crate) mod tests {
     use super::*;
     use crate::checkpoint;
-    use crate::config::Dtype;
+    use crate::config::{Dtype, Variant};
+    use crate::learn::losses::ReturnNorm;
     use crate::learn::replay::{assemble, Episode, Frames};
     use crate::learn::trainer::Run;
     use crate::model::ActInput;
@@ -294,6 +295,60 @@ pub(crate) mod tests {
         let (actor, critic) = losses_from(1.0);
         assert!(actor != 0.0 && critic > 0.0);
         assert_eq!(losses_from(0.0), (0.0, 0.0));
+    }
+
+    /// The residual regularizers join the actor's loss in full and no-odl only, as
+    /// `β_KL·KL(π ‖ N(0, σ²)) + λ_Δ·‖δa‖²`: linear in each weight, and σ matters.
+    #[test]
+    fn the_residual_regularizers_enter_the_actor_loss_as_weighted() {
+        let _rng = crate::torch_rng_lock();
+        tch::manual_seed(0);
+        let spec = vector_spec();
+        let learner = DreamerLearner::new(&tiny(), &spec, None);
+        let batch = synthetic_batch(&spec, 6, 4, 8);
+        let (_, roll, _) = losses::world_model_loss(&learner.model, &batch, &learner.cfg.train);
+        let start = roll.post.detach().flatten_batch();
+        let imag = imagine(&learner.model, &start, &batch.prev_action.flatten(0, 1), &batch.cont.flatten(0, 1), 5);
+        let actor = |variant: Variant, kl: f64, energy: f64, sigma: f64| {
+            let mut t = learner.cfg.train.clone();
+            (t.residual_kl_weight, t.energy_weight, t.residual_sigma) = (kl, energy, sigma);
+            let mut norm = ReturnNorm::new(t.return_norm_decay);
+            losses::behavior_losses(&learner.model, &imag, variant, &t, &mut norm).actor.double_value(&[])
+        };
+        // What full adds over no-reg, for given weights.
+        let extra =
+            |kl, energy, sigma| actor(Variant::Full, kl, energy, sigma) - actor(Variant::NoReg, kl, energy, sigma);
+        let close = |a: f64, b: f64| (a - b).abs() < 1e-5 * (1.0 + b.abs());
+        assert!(close(extra(0.0, 0.0, 0.5), 0.0));
+        let (kl, energy) = (extra(0.1, 0.0, 0.5), extra(0.0, 0.01, 0.5));
+        assert!(kl > 0.0 && energy > 0.0);
+        assert!(close(extra(0.2, 0.0, 0.5), 2.0 * kl) && close(extra(0.0, 0.02, 0.5), 2.0 * energy));
+        assert!(close(extra(0.1, 0.01, 0.5), kl + energy));
+        assert!(!close(extra(0.1, 0.0, 2.0), kl), "σ changes the KL's target");
+        // no-odl keeps them; absolute and no-reg have none.
+        assert!(close(actor(Variant::NoOdl, 0.1, 0.01, 0.5), actor(Variant::Full, 0.1, 0.01, 0.5)));
+        assert!(close(actor(Variant::Absolute, 0.1, 0.01, 0.5), actor(Variant::Absolute, 0.0, 0.0, 0.5)));
+    }
+
+    /// Imagination carries `a_k = tanh(a_{k−1} + δa_k)` from the start's a_{−1}.
+    #[test]
+    fn imagination_carries_the_composed_action() {
+        let _rng = crate::torch_rng_lock();
+        tch::manual_seed(0);
+        let spec = vector_spec();
+        let learner = DreamerLearner::new(&tiny(), &spec, None);
+        let batch = synthetic_batch(&spec, 7, 4, 8);
+        let (_, roll, _) = losses::world_model_loss(&learner.model, &batch, &learner.cfg.train);
+        let start = roll.post.detach().flatten_batch();
+        let prev = batch.prev_action.flatten(0, 1);
+        let imag = imagine(&learner.model, &start, &prev, &batch.cont.flatten(0, 1), 4);
+        assert!(imag.prev_action.get(0).equal(&prev));
+        for k in 0..4 {
+            let want = (imag.prev_action.get(k) + imag.residual.get(k)).tanh();
+            assert!(imag.prev_action.get(k + 1).allclose(&want, 1e-6, 1e-6, false), "step {k}");
+            // The transition and the reward head see δa_k itself.
+            assert!(imag.input.get(k).equal(&imag.residual.get(k)));
+        }
     }
 
     #[test]

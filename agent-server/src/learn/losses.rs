@@ -101,12 +101,7 @@ pub fn world_model_loss(m: &ResWm, batch: &Batch, cfg: &TrainConfig) -> (Tensor,
     let cont_logit = m.cont.forward(&feat).squeeze_dim(-1);
     let cont = cont_logit.binary_cross_entropy_with_logits::<Tensor>(&batch.cont, None, None, Reduction::Mean);
 
-    let (post, prior) = (&roll.post, &roll.prior);
-    let kl_dyn = gaussian_kl(&post.mean.detach(), &post.std.detach(), &prior.mean, &prior.std);
-    let kl_rep = gaussian_kl(&post.mean, &post.std, &prior.mean.detach(), &prior.std.detach());
-    let kl_value = kl_dyn.mean(Kind::Float).double_value(&[]);
-    let kl = kl_dyn.clamp_min(cfg.free_nats).mean(Kind::Float) * cfg.kl_dyn_scale
-        + kl_rep.clamp_min(cfg.free_nats).mean(Kind::Float) * cfg.kl_rep_scale;
+    let (kl, kl_value) = kl_balance(&roll.post, &roll.prior, cfg);
 
     let total = &recon + &reward + &cont + &kl;
     let mut terms = BTreeMap::new();
@@ -116,6 +111,17 @@ pub fn world_model_loss(m: &ResWm, batch: &Batch, cfg: &TrainConfig) -> (Tensor,
     terms.insert("wm/kl".into(), kl_value);
     terms.insert("wm/total".into(), total.double_value(&[]));
     (total, roll, terms)
+}
+
+/// KL balancing with free nats: `β_dyn·max(F, KL[sg(q) ‖ p]) + β_rep·max(F, KL[q ‖ sg(p)])`,
+/// averaged; and the KL's value, for status.
+pub fn kl_balance(post: &State, prior: &State, cfg: &TrainConfig) -> (Tensor, f64) {
+    let kl_dyn = gaussian_kl(&post.mean.detach(), &post.std.detach(), &prior.mean, &prior.std);
+    let kl_rep = gaussian_kl(&post.mean, &post.std, &prior.mean.detach(), &prior.std.detach());
+    let value = kl_dyn.mean(Kind::Float).double_value(&[]);
+    let loss = kl_dyn.clamp_min(cfg.free_nats).mean(Kind::Float) * cfg.kl_dyn_scale
+        + kl_rep.clamp_min(cfg.free_nats).mean(Kind::Float) * cfg.kl_rep_scale;
+    (loss, value)
 }
 
 /// λ-returns over [H, N]: `reward` r_0..r_{H-1}, `value` v_0..v_H, `discount` γ·c_1..γ·c_H.
@@ -300,6 +306,38 @@ pub fn behavior_losses(
 mod tests {
     use super::*;
     use tch::Device;
+
+    fn state(mean: &Tensor, std: &Tensor) -> State {
+        let z = mean.zeros_like();
+        State { deter: z.shallow_clone(), stoch: z, mean: mean.shallow_clone(), std: std.shallow_clone() }
+    }
+
+    /// Which side of each term is stop-gradiented, the β scales, and the free-nats floor.
+    #[test]
+    fn kl_balancing_sends_beta_dyn_to_the_prior_and_beta_rep_to_the_posterior() {
+        let _rng = crate::torch_rng_lock();
+        let mut cfg = crate::config::Config::preset("tiny").unwrap().train;
+        (cfg.kl_dyn_scale, cfg.kl_rep_scale, cfg.free_nats) = (0.5, 0.1, 1.0);
+        let leaf = |v: &[f32]| Tensor::from_slice(v).view([1, -1]).set_requires_grad(true);
+        // Far apart: the KL is above the floor.
+        let (qm, qs) = (leaf(&[2.0, -1.0]), leaf(&[0.5, 0.7]));
+        let (pm, ps) = (leaf(&[-1.0, 1.0]), leaf(&[1.0, 1.2]));
+        let (loss, value) = kl_balance(&state(&qm, &qs), &state(&pm, &ps), &cfg);
+        let plain = gaussian_kl(&qm, &qs, &pm, &ps).sum(Kind::Float);
+        assert!((value - plain.double_value(&[])).abs() < 1e-5 && value > cfg.free_nats);
+        let g = Tensor::run_backward(&[&loss], &[&qm, &pm], false, false);
+        let p = Tensor::run_backward(&[&plain], &[&qm, &pm], false, false);
+        assert!(g[0].allclose(&(&p[0] * 0.1), 1e-5, 1e-6, false), "the posterior gets β_rep: {} vs {}", g[0], p[0]);
+        assert!(g[1].allclose(&(&p[1] * 0.5), 1e-5, 1e-6, false), "the prior gets β_dyn: {} vs {}", g[1], p[1]);
+        assert!(((loss.double_value(&[])) - 0.6 * value).abs() < 1e-5);
+        // Close together: below the floor, a constant (β_dyn + β_rep)·F, and no gradient.
+        let (qm, pm) = (leaf(&[0.1, 0.0]), leaf(&[0.0, 0.0]));
+        let ones = Tensor::ones([1, 2], (Kind::Float, Device::Cpu));
+        let (loss, _) = kl_balance(&state(&qm, &ones), &state(&pm, &ones), &cfg);
+        assert!((loss.double_value(&[]) - 0.6).abs() < 1e-6);
+        let g = Tensor::run_backward(&[&loss], &[&qm, &pm], false, true);
+        assert!(g.iter().all(|g| !g.defined() || g.abs().sum(Kind::Float).double_value(&[]) == 0.0));
+    }
 
     #[test]
     fn gaussian_kl_matches_the_closed_form() {

@@ -272,11 +272,23 @@ mod tests {
             obs: ObsSpec::Pixels { height: 64, width: 64, channels: 3 },
             action: ActionSpace::Box { low: vec![-1.0; 2], high: vec![1.0; 2] },
         };
-        let (m, prev, out) = run_act(&spec, false);
+        let (m, prev, out) = run_act(&spec, true);
         assert_eq!(out.action.size(), vec![3, 2]);
         assert_eq!(out.state.deter.size(), vec![3, m.rssm.deter]);
-        let want = residual::compose(&prev, &out.residual);
-        assert!(out.action.allclose(&want, 1e-6, 1e-6, false));
+        // Deterministic rows take the mode: δa_t is the policy's mean at (s_t, a_{t−1}),
+        // and a_t = tanh(a_{t−1} + δa_t), computed here in f64 from the numbers.
+        let actor::PolicyDist::Gaussian { mean, .. } = m.actor.dist(&out.state.feat(), &prev) else {
+            panic!("continuous")
+        };
+        assert!(out.residual.allclose(&mean, 1e-6, 1e-6, false));
+        let v = |t: &Tensor| Vec::<f32>::try_from(t.reshape([-1])).unwrap();
+        let (prev, res, got) = (v(&prev), v(&out.residual), v(&out.action));
+        for i in 0..got.len() {
+            let want = (prev[i] as f64 + res[i] as f64).tanh();
+            assert!((got[i] as f64 - want).abs() < 1e-6, "{i}: {} vs {want}", got[i]);
+        }
+        // What replay stores as u_t, the transition's input, is δa_t itself.
+        assert!(out.input.equal(&out.residual));
     }
 
     #[test]

@@ -119,6 +119,33 @@ mod tests {
         assert!((a - b).abs().max().double_value(&[]) > 1e-4);
     }
 
+    /// `z_t = LN(FC(f(o_t) − f'(o_{t−1})))`, checked number by number: f with o_t, f'
+    /// with o_{t−1}, f minus f' (not the reverse), FC before LN. LayerNorm's own affine
+    /// part is the identity at initialisation, so LN is computed by hand here.
+    #[test]
+    fn the_odl_is_ln_of_fc_of_f_now_minus_f_prime_before() {
+        let _rng = crate::torch_rng_lock();
+        let vector = ObsSpec::Vector { dim: 4 };
+        let (_vs, m) = odl(&vector, false);
+        let o = Tensor::randn([3, 4], (Kind::Float, Device::Cpu));
+        let p = Tensor::randn([3, 4], (Kind::Float, Device::Cpu));
+        let f_prev = m.f_prev.as_ref().expect("independent f'");
+        let diff = m.f.forward(&o) - f_prev.forward(&p);
+        let x = diff.apply(&m.fc);
+        let mean = x.mean_dim(-1, true, Kind::Float);
+        let var = (&x - &mean).square().mean_dim(-1, true, Kind::Float);
+        let want = (&x - &mean) / (var + 1e-5).sqrt();
+        let got = m.forward(&o, &p);
+        assert!(got.allclose(&want, 1e-4, 1e-4, false), "{got} vs {want}");
+        // Each of the other readings gives other numbers.
+        let swapped = (f_prev.forward(&o) - m.f.forward(&p)).apply(&m.fc);
+        let negated = (f_prev.forward(&p) - m.f.forward(&o)).apply(&m.fc);
+        for wrong in [swapped, negated] {
+            let z = wrong.apply(&m.ln);
+            assert!(!got.allclose(&z, 1e-3, 1e-3, false));
+        }
+    }
+
     #[test]
     fn without_odl_the_previous_frame_is_ignored() {
         let _rng = crate::torch_rng_lock();
