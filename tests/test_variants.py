@@ -1,4 +1,5 @@
 """Every variant of the paper, on every kind of env, through the real server."""
+import re
 import tomllib
 
 import numpy as np
@@ -29,6 +30,9 @@ def test_variant_acts_and_trains(server_factory, variant, kind):
         assert status.gradient_steps >= 3, status.trainer_message
         assert all(np.isfinite(v) for v in status.losses.values()), dict(status.losses)
         assert {"wm/total", "actor/loss", "critic/loss"} <= set(status.losses)
+        # What each variant switches: the regularizers in the actor's loss (full, no-odl)...
+        regularized = status.losses["actor/regularizer"]
+        assert (regularized > 0) == (variant in ("full", "no-odl")), (variant, regularized)
 
     prev = np.zeros_like(records[0][0].action)
     composed = []
@@ -49,6 +53,20 @@ def test_variant_acts_and_trains(server_factory, variant, kind):
         prev = rec.action
     if variant == "absolute" and kind.startswith("continuous"):
         assert not all(composed), "absolute actions look residual-composed"
+
+
+def test_only_no_odl_drops_the_odls_second_encoder(server_factory):
+    """f' (the encoder of o_{t-1}) exists in every variant but no-odl: fewer weights without it."""
+    env = reswm_envs.make("dmc/cartpole-swingup", obs_type="state")
+    sizes = {}
+    for variant in ["full", "absolute", "no-odl", "no-reg"]:
+        server = server_factory(args=["--variant", variant])
+        with AgentClient(server.address) as c:
+            c.open_session(env.observation_space, env.action_space)
+        assert server.wait_for("acting model")
+        line = next(line for line in server.log if "acting model" in line)
+        sizes[variant] = int(re.search(r": (\d+) parameters", line).group(1))
+    assert sizes["no-odl"] < sizes["full"] == sizes["no-reg"] == sizes["absolute"], sizes
 
 
 def test_discrete_eval_follows_the_residual_logits_rule(server_factory):

@@ -277,8 +277,11 @@ pub fn behavior_losses(
     let energy = energy_penalty(&imag.residual, cfg.energy_weight);
     let mut actor = -objective - wmean(&entropy) * cfg.actor_entropy;
     // The regularizers act on residuals: `absolute` and `no-reg` have none.
+    let mut regularizer = 0.0;
     if variant.regularized() {
-        actor = actor + wmean(&reg_kl) * cfg.residual_kl_weight + wmean(&energy);
+        let reg = wmean(&reg_kl) * cfg.residual_kl_weight + wmean(&energy);
+        regularizer = reg.double_value(&[]);
+        actor += reg;
     }
 
     let value = m
@@ -296,6 +299,8 @@ pub fn behavior_losses(
         imag.residual.square().sum_dim_intlist(-1, false, Kind::Float).mean(Kind::Float).double_value(&[]),
     );
     terms.insert("actor/return_scale".into(), scale);
+    // What the residual regularizers added to the actor's loss (0 where the variant has none).
+    terms.insert("actor/regularizer".into(), regularizer);
     terms.insert("critic/loss".into(), critic.double_value(&[]));
     terms.insert("imag/return".into(), returns.mean(Kind::Float).double_value(&[]));
     terms.insert("imag/reward".into(), reward.mean(Kind::Float).double_value(&[]));
