@@ -56,3 +56,24 @@ def test_unknown_ids_are_refused_clearly():
         reswm_envs.make("mujoco/ant")
     with pytest.raises(ValueError, match="no dm-control task"):
         reswm_envs.make("dmc/cartpole-fly")
+
+
+# The paper's ten Atari games, and the DMC tasks its tables and ablations name (the six
+# standard ones, and hopper-hop and walker-run among the hard ones).
+PAPER_ATARI = ["assault", "beam_rider", "berzerk", "carnival", "centipede", "chopper_command", "name_this_game",
+               "phoenix", "space_invaders", "time_pilot"]
+PAPER_DMC = ["cartpole-swingup", "reacher-easy", "cheetah-run", "walker-walk", "finger-spin", "ball_in_cup-catch",
+             "hopper-hop", "walker-run"]
+
+
+@pytest.mark.parametrize("env_id", [f"atari/{g}" for g in PAPER_ATARI] + [f"dmc/{t}" for t in PAPER_DMC])
+def test_every_env_of_the_paper_constructs_and_steps(env_id):
+    env = reswm_envs.make(env_id)
+    obs, _ = env.reset(seed=0)
+    assert env.observation_space.contains(obs)
+    for _ in range(5):
+        obs, reward, terminated, truncated, _ = env.step(env.action_space.sample())
+        assert env.observation_space.contains(obs) and np.isfinite(reward)
+        if terminated or truncated:
+            break
+    env.close()
