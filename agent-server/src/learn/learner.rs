@@ -85,14 +85,14 @@ impl DreamerLearner {
 
 /// Seconds between laps, recorded under a name. (libtorch on CPU runs each op to
 /// completion, so wall-clock laps measure the phase itself.)
-struct Clock(std::time::Instant);
+pub(crate) struct Clock(std::time::Instant);
 
 impl Clock {
-    fn start() -> Self {
+    pub(crate) fn start() -> Self {
         Clock(std::time::Instant::now())
     }
 
-    fn lap(&mut self, terms: &mut BTreeMap<String, f64>, name: &str) {
+    pub(crate) fn lap(&mut self, terms: &mut BTreeMap<String, f64>, name: &str) {
         let now = std::time::Instant::now();
         terms.insert(name.into(), (now - self.0).as_secs_f64());
         self.0 = now;

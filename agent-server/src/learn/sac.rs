@@ -9,13 +9,13 @@ use tch::nn::{self, Module};
 use tch::{Kind, Tensor};
 
 use super::augment::{center_crop, random_crop};
-use super::learner::ensure_finite;
+use super::learner::{ensure_finite, Clock};
 use super::losses;
 use super::optim::AdamW;
-use super::replay::stacks::{stack, Transitions};
+use super::replay::stacks::Transitions;
 use crate::config::Config;
 use crate::model::residual;
-use crate::model::sac::{self, preprocess, SacNets};
+use crate::model::sac::{self, SacNets};
 use crate::publish::Snapshot;
 use crate::rng::Rng;
 use crate::spec::{EnvSpec, ObsSpec};
@@ -79,16 +79,26 @@ impl SacLearner {
     }
 
     /// The batch's stacks, cropped: at random with RAD's augmentation, else at the centre.
+    /// Each cropped sequence becomes floats once ([B, K, C, S, S], in what the convolutions
+    /// compute in, as they would cast it); its stacks are slices of it, channels
+    /// frame-major as acting's stacks are.
     pub fn views(&mut self, frames: &Tensor) -> Views {
         let (k, side) = (self.cfg.sac.frame_stack as i64, self.cfg.sac.crop);
-        let (now, then) = (frames.narrow(1, 0, k + 1), frames.narrow(1, 1, k + 1));
-        let (a, b) = if self.nets.parts.augment {
-            (random_crop(&now, side, &mut self.crops), random_crop(&then, side, &mut self.crops))
-        } else {
-            (center_crop(&now, side), center_crop(&then, side))
+        let dtype = self.cfg.model.conv_dtype.kind();
+        let floats = |seq: &Tensor| (seq.permute([0, 1, 4, 2, 3]).to_kind(Kind::Float) / 255.0).to_kind(dtype);
+        let slice = |x: &Tensor, from: i64| {
+            let s = x.size();
+            x.narrow(1, from, k).reshape([s[0], k * s[2], s[3], s[4]])
         };
-        let view = |seq: &Tensor, from| preprocess(&stack(seq, from, k));
-        Views { prev: view(&a, 0), obs: view(&a, 1), obs_for_next: view(&b, 0), next: view(&b, 1) }
+        if self.nets.parts.augment {
+            let (now, then) = (frames.narrow(1, 0, k + 1), frames.narrow(1, 1, k + 1));
+            let a = floats(&random_crop(&now, side, &mut self.crops));
+            let b = floats(&random_crop(&then, side, &mut self.crops));
+            Views { prev: slice(&a, 0), obs: slice(&a, 1), obs_for_next: slice(&b, 0), next: slice(&b, 1) }
+        } else {
+            let x = floats(&center_crop(frames, side));
+            Views { prev: slice(&x, 0), obs: slice(&x, 1), obs_for_next: slice(&x, 1), next: slice(&x, 2) }
+        }
     }
 
     /// What the critic sees beside the features: `a`, or `[a, a_{t−1}]`.
@@ -116,7 +126,9 @@ impl SacLearner {
         let s = self.cfg.sac.clone();
         let parts = self.nets.parts;
         let mut terms = BTreeMap::new();
+        let mut clock = Clock::start();
         let v = self.views(&batch.frames);
+        clock.lap(&mut terms, "time/crop");
         let alpha = self.nets.log_alpha.exp();
 
         let (y, conv_next) = tch::no_grad(|| {
@@ -128,6 +140,7 @@ impl SacLearner {
             let soft = q1.minimum(&q2) - &alpha * log_pi;
             (&batch.reward + &batch.not_done * s.gamma * soft, conv_next)
         });
+        clock.lap(&mut terms, "time/target");
         let conv = self.nets.critic.encoder.features(&v.obs, &v.prev);
         let z = self.nets.critic.head.forward(&conv);
         let (q1, q2) = self.nets.critic.q(&z, &self.critic_input(&batch.action, &batch.prev_action));
@@ -144,8 +157,10 @@ impl SacLearner {
             critic += (transition + reward) * s.latent_weight;
         }
         ensure_finite(&terms, "critic")?;
+        clock.lap(&mut terms, "time/critic_forward");
         terms.insert("critic/grad_norm".into(), self.opt_critic.minimize(&critic));
         ensure_finite(&terms, "critic gradient")?;
+        clock.lap(&mut terms, "time/critic_backward");
 
         // The actor's step reuses this step's conv features, detached: the encoder as it
         // was before the critic's update (SAC-AE runs it again after).
@@ -176,6 +191,7 @@ impl SacLearner {
             self.actor_terms = terms;
         }
         terms.extend(self.actor_terms.clone());
+        clock.lap(&mut terms, "time/actor");
         terms.insert("sac/alpha".into(), self.nets.log_alpha.exp().double_value(&[]));
         if step.is_multiple_of(s.target_update_every) {
             sac::soft_update(&self.vs, s.critic_tau, s.encoder_tau);
@@ -189,9 +205,10 @@ mod tests {
     use super::*;
     use crate::agent::{Learner, Policy, Step};
     use crate::config::{AgentKind, Variant};
-    use crate::learn::replay::stacks::transitions;
+    use crate::learn::replay::stacks::{stack, transitions};
     use crate::learn::replay::{Episode, Frames};
     use crate::learn::trainer::Run;
+    use crate::model::sac::preprocess;
     use crate::spec::ActionSpace;
     use crate::stats::Counters;
     use std::sync::Arc;
@@ -305,6 +322,15 @@ mod tests {
         // obs and prev of one sample share a crop: the ODL's difference stays aligned.
         let (s1, s2) = (sac.views(&frames), sac.views(&frames));
         assert!(s1.obs.equal(&s2.obs) && s1.next.equal(&s2.next), "SAC takes the centre");
+        // The stacks are those acting builds: frames cropped, stacked channels last, then NCHW.
+        let acting = |from| {
+            let kind = sac.cfg.model.conv_dtype.kind();
+            preprocess(&stack(&center_crop(&frames, 16), from, 3)).to_kind(kind).to_kind(Kind::Float)
+        };
+        let f = |t: &Tensor| t.to_kind(Kind::Float);
+        assert!(f(&s1.prev).allclose(&acting(0), 1e-6, 1e-6, false));
+        assert!(f(&s1.obs).allclose(&acting(1), 1e-6, 1e-6, false) && s1.obs_for_next.equal(&s1.obs));
+        assert!(f(&s1.next).allclose(&acting(2), 1e-6, 1e-6, false));
         assert!(a.prev.narrow(1, 3, 6).equal(&a.obs.narrow(1, 0, 6)), "shared frames, one crop");
         rad.train_step(&b).unwrap();
         assert!(b.frames.equal(&stored), "training leaves the replayed frames as they were");
@@ -346,7 +372,7 @@ mod tests {
         let mut learner = run.learner;
         assert_eq!(back.learner.crops.state(), learner.crops.state());
         let strip = |mut t: BTreeMap<String, f64>| {
-            t.retain(|k, _| !k.contains("grad_norm"));
+            t.retain(|k, _| !k.contains("grad_norm") && !k.starts_with("time/"));
             t
         };
         tch::manual_seed(9);

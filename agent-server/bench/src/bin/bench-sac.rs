@@ -37,11 +37,13 @@ struct Args {
 fn main() -> anyhow::Result<()> {
     let args = Args::parse();
     tch::set_num_threads(args.threads);
+    let phases = ["crop", "target", "critic_forward", "critic_backward", "actor"];
     println!(
-        "| agent | variant | frames | batch | conv dtype | s / update | h per 100K env steps (repeat {}) |",
-        args.repeat
+        "| agent | variant | frames | batch | conv dtype | s / update | h per 100K env steps (repeat {}) | {} |",
+        args.repeat,
+        phases.map(|p| format!("{p} s")).join(" | ")
     );
-    println!("|---|---|---|---:|---|---:|---:|");
+    println!("|---|---|---|---:|---|---:|---:|{}", "---:|".repeat(phases.len()));
     for agent in [AgentKind::Sac, AgentKind::Rad, AgentKind::Deepmdp] {
         for variant in [Variant::Absolute, Variant::Full] {
             let mut cfg = Config::load(&args.preset, None, &args.sets)?;
@@ -72,16 +74,24 @@ fn main() -> anyhow::Result<()> {
                 learner.train_step(&batch)?;
             }
             let start = Instant::now();
+            let mut spent = std::collections::BTreeMap::<String, f64>::new();
             for _ in 0..args.updates {
-                learner.train_step(&batch)?;
+                for (k, v) in learner.train_step(&batch)? {
+                    if let Some(p) = k.strip_prefix("time/") {
+                        *spent.entry(p.to_string()).or_default() += v / args.updates as f64;
+                    }
+                }
             }
             let per = start.elapsed().as_secs_f64() / args.updates as f64;
+            // The actor's phase is the mean over all updates (it runs every actor_update_every).
+            let cells: Vec<String> = phases.iter().map(|p| format!("{:.3}", spent.get(*p).unwrap_or(&0.0))).collect();
             println!(
-                "| {} | {} | {side}x{side} | {b} | {:?} | {per:.3} | {:.2} |",
+                "| {} | {} | {side}x{side} | {b} | {:?} | {per:.3} | {:.2} | {} |",
                 agent.name(),
                 variant.name(),
                 cfg.model.conv_dtype.kind(),
-                per * (100_000 / args.repeat) as f64 / 3600.0
+                per * (100_000 / args.repeat) as f64 / 3600.0,
+                cells.join(" | ")
             );
         }
     }
