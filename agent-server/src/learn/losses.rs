@@ -310,11 +310,104 @@ pub fn behavior_losses(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use tch::nn as nn_vs;
     use tch::Device;
 
     fn state(mean: &Tensor, std: &Tensor) -> State {
         let z = mean.zeros_like();
         State { deter: z.shallow_clone(), stoch: z, mean: mean.shallow_clone(), std: std.shallow_clone() }
+    }
+
+    /// A discrete rollout with a known sign of advantage: the reward head outputs the
+    /// constant `reward`, the slow critic 0, so every advantage has `reward`'s sign.
+    fn discrete_rollout(reward: f64) -> (crate::model::ResWm, nn_vs::VarStore, Imagination) {
+        let spec = crate::spec::EnvSpec {
+            obs: crate::spec::ObsSpec::Vector { dim: 3 },
+            action: crate::spec::ActionSpace::Discrete { n: 4 },
+        };
+        let cfg = crate::config::Config::preset("tiny").unwrap();
+        let (vs, m) = crate::model::build(&cfg.model, &spec, Device::Cpu);
+        tch::no_grad(|| {
+            for (name, mut t) in vs.variables() {
+                if name.starts_with("reward.") || name.starts_with("critic_target.") {
+                    let bias = name.starts_with("reward.") && name.ends_with("out.bias");
+                    let _ = t.fill_(if bias { reward } else { 0.0 });
+                }
+            }
+        });
+        let (h, n, a) = (3, 5, 4);
+        let feat = Tensor::randn([h + 1, n, m.rssm.deter + m.rssm.stoch], (Kind::Float, Device::Cpu));
+        let index = Tensor::randint(a, [h, n], (Kind::Int64, Device::Cpu));
+        let onehot = index.one_hot(a).to_kind(Kind::Float);
+        let prev = Tensor::cat(&[Tensor::zeros([1, n, a], (Kind::Float, Device::Cpu)), onehot.shallow_clone()], 0);
+        let logits = Tensor::randn([h, n, a], (Kind::Float, Device::Cpu)).set_requires_grad(true);
+        let imag = Imagination {
+            feat,
+            prev_action: prev,
+            residual: logits.shallow_clone(),
+            input: onehot.shallow_clone(),
+            policy: Policy::Categorical { logits: logits.shallow_clone(), residual: logits, index },
+            start_cont: Tensor::ones([n], (Kind::Float, Device::Cpu)),
+        };
+        (m, vs, imag)
+    }
+
+    /// REINFORCE: a positive advantage makes the taken action likelier (the loss falls as
+    /// its logit rises), a negative one less likely.
+    #[test]
+    fn the_discrete_actor_climbs_the_advantage() {
+        let _rng = crate::torch_rng_lock();
+        let mut t = crate::config::Config::preset("tiny").unwrap().train;
+        (t.actor_entropy, t.energy_weight, t.residual_kl_weight) = (0.0, 0.0, 0.0);
+        for (reward, sign) in [(1.0, -1.0), (-1.0, 1.0)] {
+            let (m, _vs, imag) = discrete_rollout(reward);
+            let Policy::Categorical { logits, index, .. } = &imag.policy else { unreachable!() };
+            let b = behavior_losses(&m, &imag, Variant::NoReg, &t, &mut ReturnNorm::new(0.99));
+            let g = Tensor::run_backward(&[&b.actor], &[logits], false, false).remove(0);
+            let taken = g.gather(-1, &index.unsqueeze(-1), false);
+            let agrees = (taken * sign).gt(0.0).all().int64_value(&[]);
+            assert_eq!(agrees, 1, "reward {reward}: d loss / d logit of the taken action must have sign {sign}");
+        }
+    }
+
+    /// Imagined returns discount each step by γ·c(ŝ_{k+1}), the continue head at the next
+    /// state: with r = 1, v' = 0 and c = 1 they are the λ-returns 1 + γλ + (γλ)² …; with
+    /// c = 0 each is its own reward.
+    #[test]
+    fn imagined_returns_discount_by_the_next_states_continue_flag() {
+        let _rng = crate::torch_rng_lock();
+        let t = crate::config::Config::preset("tiny").unwrap().train;
+        let gl = t.gamma * t.lambda;
+        for (cont_logit, want) in [(100.0, (3.0 + 2.0 * gl + gl * gl) / 3.0), (-100.0, 1.0)] {
+            let (m, vs, imag) = discrete_rollout(1.0);
+            tch::no_grad(|| {
+                for (name, mut w) in vs.variables() {
+                    if name.starts_with("cont.") {
+                        let _ = w.fill_(if name.ends_with("out.bias") { cont_logit } else { 0.0 });
+                    }
+                }
+            });
+            let b = behavior_losses(&m, &imag, Variant::NoReg, &t, &mut ReturnNorm::new(0.99));
+            let got = b.terms["imag/return"];
+            assert!((got - want).abs() < 1e-5, "continue logit {cont_logit}: mean return {got}, want {want}");
+        }
+    }
+
+    /// The discrete regularizer is KL(π ‖ softmax(κ·onehot(a_{k−1}))), not the reverse.
+    #[test]
+    fn the_discrete_residual_kl_is_of_the_policy_from_keep_the_last_action() {
+        let _rng = crate::torch_rng_lock();
+        let t = crate::config::Config::preset("tiny").unwrap().train;
+        let (m, _vs, imag) = discrete_rollout(0.0);
+        let Policy::Categorical { logits, .. } = &imag.policy else { unreachable!() };
+        let b = behavior_losses(&m, &imag, Variant::Full, &t, &mut ReturnNorm::new(0.99));
+        let logp = logits.log_softmax(-1, Kind::Float);
+        let keep = (imag.prev_action.narrow(0, 0, 3) * m.actor.kappa).log_softmax(-1, Kind::Float);
+        let forward = (logp.exp() * (&logp - &keep)).sum_dim_intlist(-1, false, Kind::Float).mean(Kind::Float);
+        let reverse = (keep.exp() * (&keep - &logp)).sum_dim_intlist(-1, false, Kind::Float).mean(Kind::Float);
+        let got = b.terms["actor/residual_kl"];
+        assert!((got - forward.double_value(&[])).abs() < 1e-5, "{got} vs KL(π‖keep) {forward}");
+        assert!((got - reverse.double_value(&[])).abs() > 1e-3, "it is not KL(keep‖π)");
     }
 
     /// Which side of each term is stop-gradiented, the β scales, and the free-nats floor.
