@@ -16,7 +16,7 @@ ENVS = {
 }
 
 
-@pytest.mark.parametrize("variant", ["full", "absolute", "no-odl", "no-reg"])
+@pytest.mark.parametrize("variant", ["full", "absolute", "no-odl", "no-reg", "plain"])
 @pytest.mark.parametrize("kind", list(ENVS))
 def test_variant_acts_and_trains(server_factory, variant, kind):
     env_id, kwargs = ENVS[kind]
@@ -41,17 +41,17 @@ def test_variant_acts_and_trains(server_factory, variant, kind):
         if kind == "discrete-pixels":
             onehot = np.eye(env.action_space.n, dtype=np.float32)[env_action]
             np.testing.assert_array_equal(rec.action, onehot)
-            if variant == "absolute":
+            if variant in ("absolute", "plain"):
                 np.testing.assert_array_equal(rec.residual, onehot - prev)
         else:
-            if variant == "absolute":
+            if variant in ("absolute", "plain"):
                 # The reply's residual is the change a_t − a_{t−1}; a_t is not composed from it.
                 np.testing.assert_allclose(rec.residual, rec.action - prev, atol=TANH_ATOL)
                 composed.append(np.allclose(rec.action, np.tanh(prev + rec.residual), atol=1e-3))
             else:
                 np.testing.assert_allclose(rec.action, np.tanh(prev + rec.residual), atol=TANH_ATOL)
         prev = rec.action
-    if variant == "absolute" and kind.startswith("continuous"):
+    if variant in ("absolute", "plain") and kind.startswith("continuous"):
         assert not all(composed), "absolute actions look residual-composed"
 
 
@@ -59,14 +59,14 @@ def test_only_no_odl_drops_the_odls_second_encoder(server_factory):
     """f' (the encoder of o_{t-1}) exists in every variant but no-odl: fewer weights without it."""
     env = reswm_envs.make("dmc/cartpole-swingup", obs_type="state")
     sizes = {}
-    for variant in ["full", "absolute", "no-odl", "no-reg"]:
+    for variant in ["full", "absolute", "no-odl", "no-reg", "plain"]:
         server = server_factory(args=["--variant", variant])
         with AgentClient(server.address) as c:
             c.open_session(env.observation_space, env.action_space)
         assert server.wait_for("acting model")
         line = next(line for line in server.log if "acting model" in line)
         sizes[variant] = int(re.search(r": (\d+) parameters", line).group(1))
-    assert sizes["no-odl"] < sizes["full"] == sizes["no-reg"] == sizes["absolute"], sizes
+    assert sizes["plain"] == sizes["no-odl"] < sizes["full"] == sizes["no-reg"] == sizes["absolute"], sizes
 
 
 def test_discrete_eval_follows_the_residual_logits_rule(server_factory):

@@ -189,14 +189,21 @@ pub enum Variant {
     NoOdl,
     /// V3: neither residual regularizer.
     NoReg,
+    /// The conventional Dreamer agent: absolute actions, a plain encoder `LN(FC(f(o_t)))`,
+    /// actor and critic on the model state alone, no residual regularizers.
+    Plain,
 }
 
 impl Variant {
     pub fn residual_actions(self) -> bool {
-        self != Variant::Absolute
+        !matches!(self, Variant::Absolute | Variant::Plain)
     }
     pub fn difference_encoder(self) -> bool {
-        self != Variant::NoOdl
+        !matches!(self, Variant::NoOdl | Variant::Plain)
+    }
+    /// Actor and critic see `a_{t−1}` beside the model state.
+    pub fn policy_sees_prev_action(self) -> bool {
+        self != Variant::Plain
     }
     pub fn regularized(self) -> bool {
         matches!(self, Variant::Full | Variant::NoOdl)
@@ -207,6 +214,7 @@ impl Variant {
             Variant::Absolute => "absolute",
             Variant::NoOdl => "no-odl",
             Variant::NoReg => "no-reg",
+            Variant::Plain => "plain",
         }
     }
 }
@@ -234,6 +242,22 @@ pub struct ModelConfig {
     /// Absent from configs written before it existed: float32.
     #[serde(default = "Dtype::float32")]
     pub dense_dtype: Dtype,
+    /// What each variant changes, as switches: unset, each follows `variant`.
+    /// The ODL's difference `f(o_t) − f'(o_{t−1})` (off: `LN(FC(f(o_t)))`).
+    #[serde(default)]
+    pub odl: Option<bool>,
+    /// Actor and critic see `a_{t−1}` beside the model state.
+    #[serde(default)]
+    pub policy_prev_action: Option<bool>,
+}
+
+impl ModelConfig {
+    pub fn difference_encoder(&self) -> bool {
+        self.odl.unwrap_or(self.variant.difference_encoder())
+    }
+    pub fn policy_sees_prev_action(&self) -> bool {
+        self.policy_prev_action.unwrap_or(self.variant.policy_sees_prev_action())
+    }
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -303,6 +327,9 @@ pub struct TrainConfig {
     pub residual_sigma: f64,
     pub residual_kl_weight: f64,
     pub energy_weight: f64,
+    /// The residual regularizers in the actor's loss; unset, as `model.variant` has them.
+    #[serde(default)]
+    pub residual_reg: Option<bool>,
     pub checkpoint_every: u64,
     /// Gradient steps in a row with a non-finite loss before the trainer fails.
     #[serde(default = "defaults::max_skipped_steps")]
@@ -521,7 +548,16 @@ fn merge(base: &mut toml::Table, over: toml::Table) {
 }
 
 /// Keys no preset sets (unset, they follow another), which `--set` may still set.
-const OPTIONAL: &[&str] = &["sac.residual", "sac.prev_action_input", "sac.odl", "sac.residual_reg", "sac.latent_model"];
+const OPTIONAL: &[&str] = &[
+    "sac.residual",
+    "sac.prev_action_input",
+    "sac.odl",
+    "sac.residual_reg",
+    "sac.latent_model",
+    "model.odl",
+    "model.policy_prev_action",
+    "train.residual_reg",
+];
 
 fn apply_set(root: &mut toml::Table, set: &str) -> Result<()> {
     let Some((path, raw)) = set.split_once('=') else {

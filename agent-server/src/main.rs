@@ -45,7 +45,7 @@ struct Args {
     config: Option<PathBuf>,
 
     /// Override one config value, e.g. --set train.batch_size=8 or --set model.variant=absolute
-    /// (variants: full, absolute, no-odl, no-reg; repeatable; applied last).
+    /// (variants: full, absolute, no-odl, no-reg, plain; repeatable; applied last).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     sets: Vec<String>,
 
@@ -53,7 +53,7 @@ struct Args {
     #[arg(long)]
     seed: Option<u64>,
 
-    /// Shortcut for --set model.variant=...: full, absolute, no-odl or no-reg.
+    /// Shortcut for --set model.variant=...: full, absolute, no-odl, no-reg or plain.
     #[arg(long)]
     variant: Option<String>,
 

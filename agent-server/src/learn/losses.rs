@@ -245,7 +245,8 @@ pub fn behavior_losses(
     let feat_next = imag.feat.narrow(0, 1, h);
     let reward = m.reward.forward(&Tensor::cat(&[&feat_now, &imag.input], -1)).squeeze_dim(-1);
     let discount = m.cont.forward(&feat_next).squeeze_dim(-1).sigmoid() * cfg.gamma;
-    let target_v = m.critic_target.forward(&Tensor::cat(&[&imag.feat, &imag.prev_action], -1)).squeeze_dim(-1);
+    let seen = m.actor.seen(&imag.prev_action);
+    let target_v = m.critic_target.forward(&Tensor::cat(&[&imag.feat, &seen], -1)).squeeze_dim(-1);
     let returns = lambda_return(&reward, &target_v, &discount, cfg.lambda);
     // w_k = c_0 · Π_{j<k} γ·c_{j+1}: the chain starts with the start state's own flag
     // (DreamerV2 and V3 do the same), so a rollout from a terminal state weighs nothing.
@@ -278,16 +279,13 @@ pub fn behavior_losses(
     let mut actor = -objective - wmean(&entropy) * cfg.actor_entropy;
     // The regularizers act on residuals: `absolute` and `no-reg` have none.
     let mut regularizer = 0.0;
-    if variant.regularized() {
+    if cfg.residual_reg.unwrap_or(variant.regularized()) {
         let reg = wmean(&reg_kl) * cfg.residual_kl_weight + wmean(&energy);
         regularizer = reg.double_value(&[]);
         actor += reg;
     }
 
-    let value = m
-        .critic
-        .forward(&Tensor::cat(&[feat_now.detach(), imag.prev_action.narrow(0, 0, h).detach()], -1))
-        .squeeze_dim(-1);
+    let value = m.critic.forward(&Tensor::cat(&[feat_now.detach(), seen.narrow(0, 0, h).detach()], -1)).squeeze_dim(-1);
     let critic = wmean(&((value - returns.detach()).square() * 0.5));
 
     let mut terms = BTreeMap::new();

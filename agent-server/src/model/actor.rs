@@ -18,6 +18,8 @@ pub struct Actor {
     discrete: bool,
     residual: bool,
     prev_in_transition: bool,
+    /// Whether it sees `a_{t−1}` beside the state (off: zeros in its place).
+    pub sees_prev: bool,
     min_std: f64,
     max_std: f64,
     pub kappa: f64,
@@ -50,6 +52,15 @@ pub struct Choice {
 }
 
 impl Actor {
+    /// `a_{t−1}` as actor and critic see it: itself, or zeros where they see the state alone.
+    pub fn seen(&self, prev_action: &Tensor) -> Tensor {
+        if self.sees_prev {
+            prev_action.shallow_clone()
+        } else {
+            prev_action.zeros_like()
+        }
+    }
+
     pub fn new(vs: nn::Path, cfg: &ModelConfig, feat: i64, action_dim: i64, discrete: bool) -> Self {
         let out = if discrete { action_dim } else { 2 * action_dim };
         Actor {
@@ -57,6 +68,7 @@ impl Actor {
             discrete,
             residual: cfg.variant.residual_actions(),
             prev_in_transition: cfg.transition_prev_action,
+            sees_prev: cfg.policy_sees_prev_action(),
             min_std: cfg.actor_min_std,
             max_std: cfg.actor_max_std,
             kappa: cfg.discrete_kappa,
@@ -64,7 +76,7 @@ impl Actor {
     }
 
     pub fn dist(&self, feat: &Tensor, prev_action: &Tensor) -> PolicyDist {
-        let out = self.net.forward(&Tensor::cat(&[feat, prev_action], -1));
+        let out = self.net.forward(&Tensor::cat(&[feat, &self.seen(prev_action)], -1));
         if self.discrete {
             let logits = if self.residual {
                 residual::compose_logits(prev_action, &out, self.kappa)

@@ -326,6 +326,36 @@ mod tests {
         assert!(out.input.equal(&out.action));
     }
 
+    /// The plain Dreamer's actor acts on the model state alone; the others (and plain with
+    /// `model.policy_prev_action = true`) see a_{t−1} too. Plain has no f' either.
+    #[test]
+    fn only_the_plain_agent_acts_on_the_state_alone() {
+        let _rng = crate::torch_rng_lock();
+        let spec = EnvSpec {
+            obs: ObsSpec::Vector { dim: 5 },
+            action: ActionSpace::Box { low: vec![-1.0; 2], high: vec![1.0; 2] },
+        };
+        let mean_at = |variant, switch: Option<bool>| {
+            let mut cfg = Config::preset("tiny").unwrap().model;
+            (cfg.variant, cfg.policy_prev_action) = (variant, switch);
+            let (vs, m) = build(&cfg, &spec, Device::Cpu);
+            let feat = Tensor::randn([3, m.rssm.deter + m.rssm.stoch], (Kind::Float, Device::Cpu));
+            let mean = |prev: f64| {
+                let prev = Tensor::full([3, 2], prev, (Kind::Float, Device::Cpu));
+                let actor::PolicyDist::Gaussian { mean, .. } = m.actor.dist(&feat, &prev) else { panic!() };
+                mean
+            };
+            let f_prev = vs.variables().keys().any(|k| k.contains("f_prev"));
+            (mean(-0.5).equal(&mean(0.7)), f_prev)
+        };
+        use crate::config::Variant;
+        assert_eq!(mean_at(Variant::Plain, None), (true, false));
+        assert_eq!(mean_at(Variant::Absolute, None), (false, true));
+        assert_eq!(mean_at(Variant::Full, None), (false, true));
+        assert!(!mean_at(Variant::Plain, Some(true)).0);
+        assert!(mean_at(Variant::Absolute, Some(false)).0);
+    }
+
     #[test]
     fn discrete_act_is_one_hot() {
         let _rng = crate::torch_rng_lock();

@@ -26,7 +26,7 @@ impl Odl {
     pub fn new(vs: nn::Path, obs: &ObsSpec, cfg: &ModelConfig) -> Self {
         let net = |p: nn::Path| ObsNet::new(p, obs, cfg);
         let f = net(&vs / "f");
-        let difference = cfg.variant.difference_encoder();
+        let difference = cfg.difference_encoder();
         let f_prev = (difference && !cfg.shared_odl_encoder).then(|| net(&vs / "f_prev"));
         let fc = Dense::new(&vs / "fc", f.out_dim(), cfg.embed, true, cfg.dense_dtype.kind());
         let ln = nn::layer_norm(&vs / "ln", vec![cfg.embed], Default::default());

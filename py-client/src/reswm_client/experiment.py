@@ -39,7 +39,7 @@ from reswm_client.runner import env_kwargs
 from reswm_client.server import LocalServer
 from reswm_envs import make_env
 
-VARIANTS = ("full", "absolute", "no-odl", "no-reg")
+VARIANTS = ("full", "absolute", "no-odl", "no-reg", "plain")
 
 
 @dataclass

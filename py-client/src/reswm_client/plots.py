@@ -21,8 +21,9 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-# The paper's order: V1 … V4; the plug-in agents after, each baseline before +ResWM.
-ORDER = {"absolute": "V1 absolute", "no-odl": "V2 no-odl", "no-reg": "V3 no-reg", "full": "V4 full (ResWM)",
+# The conventional agent, then the paper's V1 … V4; the plug-in agents after, each baseline before +ResWM.
+ORDER = {"plain": "plain Dreamer", "absolute": "V1 absolute", "no-odl": "V2 no-odl", "no-reg": "V3 no-reg",
+         "full": "V4 full (ResWM)",
          "sac absolute": "pixel SAC", "sac full": "pixel SAC + ResWM", "deepmdp absolute": "DeepMDP",
          "deepmdp full": "DeepMDP + ResWM", "rad absolute": "RAD", "rad full": "RAD + ResWM"}
 
