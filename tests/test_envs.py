@@ -77,3 +77,31 @@ def test_every_env_of_the_paper_constructs_and_steps(env_id):
         if terminated or truncated:
             break
     env.close()
+
+
+@pytest.mark.parametrize("kind", ["shapes", "noise", "colors", "images"])
+def test_a_distracting_background_moves_and_leaves_the_body_untouched(kind):
+    from reswm_envs.backgrounds import background_mask
+
+    env = reswm_envs.make("dmc/walker-walk", background=kind)
+    check_env(env, skip_render_check=True)
+    obs, _ = env.reset(seed=1)
+    physics = env._env.physics
+    frames, masks = [], []
+    for _ in range(3):
+        obs, *_ = env.step(np.zeros(env.action_space.shape, np.float32))
+        plain = physics.render(*env.size, camera_id=env.camera, render_flag_overrides=env._flags)
+        mask = background_mask(physics, env.size, env.camera)
+        assert 0 < mask.mean() < 1
+        # The body is the plain render's, pixel for pixel; the sky and the floor are not.
+        np.testing.assert_array_equal(obs[~mask], plain[~mask])
+        assert (obs[mask] != plain[mask]).any()
+        frames.append(obs)
+        masks.append(mask)
+    both = masks[1] & masks[2]
+    assert (frames[1][both] != frames[2][both]).any(), "the background moves from step to step"
+    # Each episode gets a background of its own.
+    first, _ = env.reset(seed=2)
+    second, _ = env.reset(seed=3)
+    m = background_mask(physics, env.size, env.camera)
+    assert (first[m] != second[m]).any()

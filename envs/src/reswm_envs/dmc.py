@@ -3,7 +3,8 @@
 Observations are rendered frames (``obs_type="pixels"``, 64x64x3 uint8 by default)
 or the flattened proprioceptive state (``obs_type="state"``, float32). Actions are the
 task's own bounded box. An episode that reaches the suite's time limit is
-*truncated*; one whose final discount is 0 is *terminated*.
+*truncated*; one whose final discount is 0 is *terminated*. ``background=`` one of
+``reswm_envs.backgrounds.KINDS`` paints a moving distraction behind the body.
 """
 from __future__ import annotations
 
@@ -36,8 +37,11 @@ class DMCEnv(gym.Env):
         fast_render: bool = True,
         render_mode: str | None = None,
         seed: int | None = None,
+        background: str | None = None,
     ):
         from dm_control import suite
+
+        from reswm_envs.backgrounds import Background
 
         if obs_type not in ("pixels", "state"):
             raise ValueError(f"obs_type must be 'pixels' or 'state', got {obs_type!r}")
@@ -58,6 +62,9 @@ class DMCEnv(gym.Env):
         self._flags = FAST_RENDER_FLAGS if fast_render else None
         if fast_render:
             self._env.physics.model.vis.quality.offsamples = 0
+        if background is not None and obs_type != "pixels":
+            raise ValueError("a background needs obs_type='pixels'")
+        self._background = Background(background, self.size) if background is not None else None
 
         spec = self._env.action_spec()
         self.action_space = spaces.Box(
@@ -77,7 +84,13 @@ class DMCEnv(gym.Env):
 
     def _obs(self, time_step) -> np.ndarray:
         if self.obs_type == "pixels":
-            return self._render()
+            frame = self._render()
+            if self._background is not None:
+                from reswm_envs.backgrounds import background_mask
+
+                mask = background_mask(self._env.physics, self.size, self.camera)
+                frame[mask] = self._background.frame()[mask]
+            return frame
         parts = [np.asarray(v, dtype=np.float32).ravel() for v in time_step.observation.values()]
         return np.concatenate(parts)
 
@@ -85,6 +98,8 @@ class DMCEnv(gym.Env):
         super().reset(seed=seed)
         if seed is not None:
             self._env.task.random.seed(seed)
+        if self._background is not None:  # a new picture and path every episode
+            self._background.reset(self.np_random)
         time_step = self._env.reset()
         return self._obs(time_step), {}
 
