@@ -87,3 +87,24 @@ def test_a_plug_in_agent_refuses_what_it_cannot_act_in(server_factory):
                 c.open_session(obs, spaces.Box(-1.0, 1.0, (1,), np.float32))
             assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT
             assert why in err.value.details(), err.value.details()
+
+
+@pytest.mark.parametrize("agent,side", [("rad", 20), ("dreamer", 32)])
+def test_attention_maps_are_drawn_from_a_checkpoint_and_its_runs_frames(server_factory, tmp_path, agent, side):
+    from reswm_client import attention
+
+    ckpt = tmp_path / "ckpt"
+    server = server_factory(args=["--agent", agent, "--checkpoint-dir", str(ckpt), "--set", "train.prefill_steps=20"])
+    env = Brightness(side)
+    with AgentClient(server.address, timeout=30) as c:
+        returns(c, env, 4, eval=False, seed=0)
+        c.save_checkpoint()
+    server.stop()
+    run = attention.maps_of(str(ckpt), count=5)
+    assert run["frames"].shape == (5, side - 4 if agent == "rad" else side, side - 4 if agent == "rad" else side, 3)
+    np.testing.assert_allclose(run["maps"].sum(axis=(1, 2)), 1.0, atol=1e-5)
+    # The frames are the run's own: the episode's grey levels, as the env drew them.
+    assert len(np.unique(run["frames"][0])) == 1
+    out = tmp_path / "attention.png"
+    attention.draw([run, run], out)
+    assert out.stat().st_size > 1000

@@ -1,6 +1,7 @@
 //! The ResWM model: ODL encoder, RSSM, heads, residual actor and critic, all under
 //! one `VarStore` so that a snapshot of it is a snapshot of everything.
 pub mod actor;
+pub mod attention;
 pub mod nets;
 pub mod odl;
 pub mod residual;

@@ -137,11 +137,18 @@ impl ConvEncoder {
 impl Module for ConvEncoder {
     /// `xs`: [B, C, H, W] floats in [-0.5, 0.5] → [B, out_dim].
     fn forward(&self, xs: &Tensor) -> Tensor {
+        self.maps(xs).flatten(1, -1)
+    }
+}
+
+impl ConvEncoder {
+    /// The last layer's feature maps, [B, C, H/16, W/16] float32 (what `forward` flattens).
+    pub fn maps(&self, xs: &Tensor) -> Tensor {
         let mut x = xs.shallow_clone();
         for (conv, ln) in &self.convs {
             x = channel_norm(self::conv(&x, conv, self.dtype), ln).silu();
         }
-        x.flatten(1, -1).to_kind(Kind::Float)
+        x.to_kind(Kind::Float)
     }
 }
 
@@ -213,6 +220,14 @@ impl ObsNet {
         match self {
             ObsNet::Conv(c) => c.out_dim,
             ObsNet::Mlp(_, units) => *units,
+        }
+    }
+
+    /// The last conv layer's feature maps; `None` for vectors.
+    pub fn maps(&self, xs: &Tensor) -> Option<Tensor> {
+        match self {
+            ObsNet::Conv(c) => Some(c.maps(xs)),
+            ObsNet::Mlp(..) => None,
         }
     }
 }

@@ -38,6 +38,16 @@ impl Odl {
         self.embed(obs, self.prev_features(prev_obs).as_ref())
     }
 
+    /// The feature maps the FC reads, before flattening: `f(o_t) − f'(o_{t−1})` of the
+    /// last conv layers (or `f(o_t)` without the difference); `None` for vectors.
+    pub fn maps(&self, obs: &Tensor, prev_obs: &Tensor) -> Option<Tensor> {
+        let now = self.f.maps(obs)?;
+        Some(match self.difference {
+            true => now - self.f_prev.as_ref().unwrap_or(&self.f).maps(prev_obs)?,
+            false => now,
+        })
+    }
+
     /// `f'(o_{t-1})`, which acting computes before `o_t` arrives; `None` without the difference.
     pub fn prev_features(&self, prev_obs: &Tensor) -> Option<Tensor> {
         self.difference.then(|| self.f_prev.as_ref().unwrap_or(&self.f).forward(prev_obs))

@@ -36,13 +36,18 @@ impl Convs {
 
     /// [B, C, S, S] in [0, 1] → [B, filters · s · s], float32.
     fn forward(&self, x: &Tensor) -> Tensor {
+        self.maps(x).flatten(1, -1)
+    }
+
+    /// The last layer's feature maps, [B, filters, s, s] float32.
+    fn maps(&self, x: &Tensor) -> Tensor {
         let mut x = x.to_kind(self.dtype);
         for (i, c) in self.layers.iter().enumerate() {
             let stride = if i == 0 { 2 } else { 1 };
             let (w, b) = (c.ws.to_kind(self.dtype), c.bs.as_ref().map(|b| b.to_kind(self.dtype)));
             x = x.conv2d(&w, b.as_ref(), [stride; 2], [0; 2], [1; 2], 1).relu();
         }
-        x.flatten(1, -1).to_kind(Kind::Float)
+        x.to_kind(Kind::Float)
     }
 }
 
@@ -62,6 +67,14 @@ impl Encoder {
     fn new(vs: nn::Path, channels: i64, cfg: &SacConfig, odl: bool, dtype: Kind) -> Self {
         let convs = |name| Convs::new(&vs / name, channels, cfg, dtype);
         Encoder { f: convs("f"), f_prev: odl.then(|| convs("f_prev")) }
+    }
+
+    /// The maps the head reads, before flattening: `f(o_t) − f'(o_{t−1})`, or `f(o_t)`.
+    pub fn maps(&self, obs: &Tensor, prev: &Tensor) -> Tensor {
+        match &self.f_prev {
+            Some(f_prev) => self.f.maps(obs) - f_prev.maps(prev),
+            None => self.f.maps(obs),
+        }
     }
 
     /// `obs`, `prev`: stacks [B, C·k, S, S] in [0, 1].

@@ -132,7 +132,7 @@ impl ReplayLog {
         };
         numbers.sort_unstable();
         for &n in &numbers {
-            match read_segment(&segment_path(dir, n), &mut assembler) {
+            match read_segment(&segment_path(dir, n), &mut assembler, true) {
                 Ok(steps) => segments.push_back((n, steps)),
                 Err(e) => assembler.dropped.push(format!("{e:#}")),
             }
@@ -143,6 +143,20 @@ impl ReplayLog {
             ReplayLog { dir: dir.to_path_buf(), file: None, segment, written: 0, segments, capacity, zstd_level };
         loaded.write_error = log.roll().err().map(|e| format!("{e:#}"));
         Ok((log, loaded))
+    }
+
+    /// The episodes in `dir`, read without writing anything there (no torn tail is cut,
+    /// no segment opened): for tools that look at a run's replay.
+    pub fn read(dir: &Path) -> Result<Loaded> {
+        let mut numbers = segment_numbers(dir)?;
+        numbers.sort_unstable();
+        let mut assembler = Assembler::default();
+        for n in numbers {
+            if let Err(e) = read_segment(&segment_path(dir, n), &mut assembler, false) {
+                assembler.dropped.push(format!("{e:#}"));
+            }
+        }
+        Ok(assembler.finish())
     }
 
     /// Appends one record; the bytes reach the OS before this returns (a `kill -9` of
@@ -232,7 +246,7 @@ fn framed(payload: &[u8]) -> Vec<u8> {
 /// reported and skipped up to the next good one; one at the file's end (a torn last
 /// write) is also cut off the file, so that a later start does not report it again.
 /// Returns the transitions its good records hold.
-fn read_segment(path: &Path, assembler: &mut Assembler) -> Result<u64> {
+fn read_segment(path: &Path, assembler: &mut Assembler, repair: bool) -> Result<u64> {
     let meta = std::fs::metadata(path).with_context(|| format!("reading {}", path.display()))?;
     if !meta.is_file() {
         bail!("{} is not a regular file", path.display());
@@ -242,6 +256,11 @@ fn read_segment(path: &Path, assembler: &mut Assembler) -> Result<u64> {
         .and_then(|mut f| f.read_to_end(&mut bytes))
         .with_context(|| format!("reading {}", path.display()))?;
     let name = path.file_name().unwrap_or_default().to_string_lossy();
+    // Segments written before records had a marker: length, checksum, payload.
+    let legacy = !bytes.starts_with(&MARKER) && legacy_frame(&bytes).is_ok();
+    if legacy {
+        return Ok(read_legacy(&bytes, &name, assembler));
+    }
     let (mut at, mut steps) = (0usize, 0u64);
     while at < bytes.len() {
         let why = match record_at(&bytes[at..]) {
@@ -255,8 +274,10 @@ fn read_segment(path: &Path, assembler: &mut Assembler) -> Result<u64> {
         let next = (at + 1..bytes.len()).find(|&i| bytes[i..].starts_with(&MARKER) && record_at(&bytes[i..]).is_ok());
         let Some(next) = next else {
             assembler.dropped.push(format!("{name}: dropped {} bytes from offset {at}: {why}", bytes.len() - at));
-            if let Ok(f) = OpenOptions::new().write(true).open(path) {
-                let _ = f.set_len(at as u64);
+            if repair {
+                if let Ok(f) = OpenOptions::new().write(true).open(path) {
+                    let _ = f.set_len(at as u64);
+                }
             }
             break;
         };
@@ -264,6 +285,43 @@ fn read_segment(path: &Path, assembler: &mut Assembler) -> Result<u64> {
         at = next;
     }
     Ok(steps)
+}
+
+/// A segment of the format before the marker: records up to the first bad one.
+fn read_legacy(bytes: &[u8], name: &str, assembler: &mut Assembler) -> u64 {
+    let (mut at, mut steps) = (0usize, 0u64);
+    while at < bytes.len() {
+        let why = match legacy_frame(&bytes[at..]) {
+            Ok((payload, size)) => match decode(payload) {
+                Ok(record) => {
+                    steps += assembler.add(record);
+                    at += size;
+                    continue;
+                }
+                Err(e) => format!("a record that does not decode ({e:#})"),
+            },
+            Err(why) => why,
+        };
+        assembler.dropped.push(format!("{name}: dropped {} bytes from offset {at}: {why}", bytes.len() - at));
+        break;
+    }
+    steps
+}
+
+fn legacy_frame(bytes: &[u8]) -> Result<(&[u8], usize), String> {
+    if bytes.len() < 8 {
+        return Err("a torn record header".into());
+    }
+    let len = u32::from_le_bytes(bytes[0..4].try_into().expect("4 bytes"));
+    let crc = u32::from_le_bytes(bytes[4..8].try_into().expect("4 bytes"));
+    if len > MAX_RECORD || 8 + len as usize > bytes.len() {
+        return Err(format!("a torn record ({len} bytes announced, {} there)", bytes.len() - 8));
+    }
+    let payload = &bytes[8..8 + len as usize];
+    if crc32fast::hash(payload) != crc {
+        return Err("a record whose checksum does not match".into());
+    }
+    Ok((payload, 8 + len as usize))
 }
 
 /// The whole record at the start of `bytes`, and its size with its frame.
@@ -668,6 +726,25 @@ mod tests {
         let (_, loaded) = ReplayLog::open(&d, 1_000_000, 1).unwrap();
         let got: Vec<_> = loaded.episodes.iter().map(|e| (e.len(), e.carried.clone())).collect();
         assert_eq!(got, vec![(4, carried.clone()), (2, carried)]);
+        std::fs::remove_dir_all(&d).unwrap();
+    }
+
+    /// A log written before records had a marker still loads.
+    #[test]
+    fn segments_of_the_format_before_the_marker_still_load() {
+        let d = dir("legacy");
+        std::fs::create_dir_all(&d).unwrap();
+        let mut bytes = vec![];
+        for k in 1..=2 {
+            let payload = encode(&end(k, 0, 3, 3), 0).unwrap();
+            bytes.extend_from_slice(&(payload.len() as u32).to_le_bytes());
+            bytes.extend_from_slice(&crc32fast::hash(&payload).to_le_bytes());
+            bytes.extend_from_slice(&payload);
+        }
+        std::fs::write(segment_path(&d, 1), &bytes).unwrap();
+        let (_, loaded) = ReplayLog::open(&d, 1_000_000, 1).unwrap();
+        assert_eq!(loaded.episodes.len(), 2, "{:?}", loaded.dropped);
+        assert!(loaded.dropped.is_empty());
         std::fs::remove_dir_all(&d).unwrap();
     }
 
