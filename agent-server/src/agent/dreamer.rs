@@ -6,7 +6,7 @@ use std::collections::BTreeMap;
 use anyhow::Result;
 use tch::{nn, Device, Kind, Tensor};
 
-use super::{Agent, Choice, Learner, Policy, Sampling, Step};
+use super::{to_vec, Agent, Choice, Learner, Policy, Sampling, Step};
 use crate::checkpoint::Component;
 use crate::config::Config;
 use crate::learn::learner::DreamerLearner;
@@ -223,8 +223,4 @@ impl Learner for DreamerLearner {
             ("return_norm", &mut self.norm),
         ]
     }
-}
-
-fn to_vec(t: &Tensor) -> Vec<f32> {
-    t.to_device(Device::Cpu).to_kind(Kind::Float).contiguous().view([-1]).try_into().expect("float tensor")
 }

@@ -109,3 +109,8 @@ pub trait Learner: Sized + Send + 'static {
 #[derive(Debug, thiserror::Error)]
 #[error("{0}")]
 pub struct NonFinite(pub String);
+
+/// A tensor's values as float32, on the CPU: what a reply carries.
+pub(crate) fn to_vec(t: &Tensor) -> Vec<f32> {
+    t.to_device(tch::Device::Cpu).to_kind(tch::Kind::Float).contiguous().view([-1]).try_into().expect("float tensor")
+}

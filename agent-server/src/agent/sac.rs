@@ -10,7 +10,7 @@ use std::sync::Arc;
 use anyhow::Result;
 use tch::{nn, Device, Kind, Tensor};
 
-use super::{Agent, Choice, Learner, Policy, Sampling, Step};
+use super::{to_vec, Agent, Choice, Learner, Policy, Sampling, Step};
 use crate::checkpoint::Component;
 use crate::config::Config;
 use crate::learn::augment::center_crop;
@@ -205,8 +205,4 @@ impl Learner for SacLearner {
             ("crops", &mut self.crops),
         ]
     }
-}
-
-fn to_vec(t: &Tensor) -> Vec<f32> {
-    t.to_device(Device::Cpu).to_kind(Kind::Float).contiguous().view([-1]).try_into().expect("float tensor")
 }
