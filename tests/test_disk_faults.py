@@ -109,15 +109,18 @@ def test_a_full_disk_is_reported_acting_goes_on_and_nothing_stored_is_lost(serve
         wait_until(lambda: c.status().replay_log_failed_writes >= 5)
         st = c.status()
         assert "No space left on device" in st.replay_log_error, st.replay_log_error
-        steps = st.gradient_steps
         wait_until(lambda: "No space left on device" in c.status().checkpoint_error)
         wait_until(lambda: c.health() == "NOT_SERVING", timeout=5)
+        # Training goes on in memory past the failed checkpoint (one more episode makes
+        # more gradient steps due); the last good checkpoint stays, no partial one is left.
+        steps = c.status().gradient_steps
+        play(session, rng, EPISODE)
+        wait_until(lambda: c.status().gradient_steps > steps)
         st = c.status()
-        # Training goes on in memory; the last good checkpoint stays, no partial one is left.
-        assert st.trainer_state == pb.TRAINING and st.gradient_steps > steps
+        assert st.trainer_state == pb.TRAINING
         assert open(disk.outside("ckpt/latest")).read() == before
         assert not [n for n in os.listdir(disk.outside("ckpt")) if n.startswith(".tmp-")]
-        assert st.episodes_stored == 8  # in memory, all of them
+        assert st.episodes_stored == 9  # in memory, all of them
 
         disk.free()
         play(session, rng, 2 * EPISODE)
@@ -136,11 +139,11 @@ def test_a_full_disk_is_reported_acting_goes_on_and_nothing_stored_is_lost(serve
     with AgentClient(again.address, timeout=30) as c:
         st = c.status()
         # Everything stored before the fault, and after it, is back: 5 + 2 episodes of 20
-        # steps and the 20-step one that spanned it. The three that ended while the disk
+        # steps and the 20-step one that spanned it. The four that ended while the disk
         # was full were only in memory.
         assert st.episodes_stored == 8
         assert st.replay_steps == 8 * EPISODE
-        assert st.steps_ingested == 10 * EPISODE + 20
+        assert st.steps_ingested == 11 * EPISODE + 20
 
 
 def test_a_read_only_folder_is_reported_and_the_server_serves_what_it_holds(server_factory, disk):
