@@ -257,13 +257,13 @@ fn read_segment(path: &Path, assembler: &mut Assembler, repair: bool) -> Result<
         .with_context(|| format!("reading {}", path.display()))?;
     let name = path.file_name().unwrap_or_default().to_string_lossy();
     // Segments written before records had a marker: length, checksum, payload.
-    let legacy = !bytes.starts_with(&MARKER) && legacy_frame(&bytes).is_ok();
+    let legacy = !bytes.starts_with(&MARKER) && unmarked_frame(&bytes).is_ok();
     if legacy {
         return Ok(read_legacy(&bytes, &name, assembler));
     }
     let (mut at, mut steps) = (0usize, 0u64);
     while at < bytes.len() {
-        let why = match record_at(&bytes[at..]) {
+        let why = match record_at(&bytes[at..], frame) {
             Ok((record, size)) => {
                 steps += assembler.add(record);
                 at += size;
@@ -271,7 +271,8 @@ fn read_segment(path: &Path, assembler: &mut Assembler, repair: bool) -> Result<
             }
             Err(why) => why,
         };
-        let next = (at + 1..bytes.len()).find(|&i| bytes[i..].starts_with(&MARKER) && record_at(&bytes[i..]).is_ok());
+        let next =
+            (at + 1..bytes.len()).find(|&i| bytes[i..].starts_with(&MARKER) && record_at(&bytes[i..], frame).is_ok());
         let Some(next) = next else {
             assembler.dropped.push(format!("{name}: dropped {} bytes from offset {at}: {why}", bytes.len() - at));
             if repair {
@@ -291,15 +292,12 @@ fn read_segment(path: &Path, assembler: &mut Assembler, repair: bool) -> Result<
 fn read_legacy(bytes: &[u8], name: &str, assembler: &mut Assembler) -> u64 {
     let (mut at, mut steps) = (0usize, 0u64);
     while at < bytes.len() {
-        let why = match legacy_frame(&bytes[at..]) {
-            Ok((payload, size)) => match decode(payload) {
-                Ok(record) => {
-                    steps += assembler.add(record);
-                    at += size;
-                    continue;
-                }
-                Err(e) => format!("a record that does not decode ({e:#})"),
-            },
+        let why = match record_at(&bytes[at..], unmarked_frame) {
+            Ok((record, size)) => {
+                steps += assembler.add(record);
+                at += size;
+                continue;
+            }
             Err(why) => why,
         };
         assembler.dropped.push(format!("{name}: dropped {} bytes from offset {at}: {why}", bytes.len() - at));
@@ -308,7 +306,9 @@ fn read_legacy(bytes: &[u8], name: &str, assembler: &mut Assembler) -> u64 {
     steps
 }
 
-fn legacy_frame(bytes: &[u8]) -> Result<(&[u8], usize), String> {
+/// Length, checksum and payload at the start of `bytes` (a record after its marker, or
+/// one of the format before it): the payload and its size with the length and checksum.
+fn unmarked_frame(bytes: &[u8]) -> Result<(&[u8], usize), String> {
     if bytes.len() < 8 {
         return Err("a torn record header".into());
     }
@@ -324,8 +324,12 @@ fn legacy_frame(bytes: &[u8]) -> Result<(&[u8], usize), String> {
     Ok((payload, 8 + len as usize))
 }
 
-/// The whole record at the start of `bytes`, and its size with its frame.
-fn record_at(bytes: &[u8]) -> Result<(Record, usize), String> {
+/// Reads one frame: its payload and its size with the frame, or why it is not one.
+type FrameReader = fn(&[u8]) -> Result<(&[u8], usize), String>;
+
+/// The whole record at the start of `bytes`, framed as `frame` reads it, and its size
+/// with its frame.
+fn record_at(bytes: &[u8], frame: FrameReader) -> Result<(Record, usize), String> {
     let (payload, size) = frame(bytes)?;
     let record = decode(payload).map_err(|e| format!("a record that does not decode ({e:#})"))?;
     Ok((record, size))
@@ -339,16 +343,8 @@ fn frame(bytes: &[u8]) -> Result<(&[u8], usize), String> {
     if bytes[0..4] != MARKER {
         return Err("no record marker".into());
     }
-    let len = u32::from_le_bytes(bytes[4..8].try_into().expect("4 bytes"));
-    let crc = u32::from_le_bytes(bytes[8..12].try_into().expect("4 bytes"));
-    if len > MAX_RECORD || HEADER + len as usize > bytes.len() {
-        return Err(format!("a torn record ({len} bytes announced, {} there)", bytes.len() - HEADER));
-    }
-    let payload = &bytes[HEADER..HEADER + len as usize];
-    if crc32fast::hash(payload) != crc {
-        return Err("a record whose checksum does not match".into());
-    }
-    Ok((payload, HEADER + len as usize))
+    let (payload, size) = unmarked_frame(&bytes[MARKER.len()..])?;
+    Ok((payload, MARKER.len() + size))
 }
 
 /// Joins parts into episodes.
