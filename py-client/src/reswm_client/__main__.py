@@ -6,6 +6,7 @@ import sys
 
 from reswm_client.client import AgentClient
 from reswm_client.runner import env_kwargs, run
+from reswm_client.vector import MODES, default_mode, make_vector_env
 from reswm_envs import make_env
 
 
@@ -21,6 +22,11 @@ def main(argv: list[str] | None = None) -> int:
     p_run.add_argument("--eval", action="store_true", help="deterministic actions, nothing stored")
     p_run.add_argument("--env-arg", action="append", default=[], metavar="KEY=VALUE",
                        help="keyword argument for the env, e.g. action_repeat=4 or obs_type=state")
+    p_run.add_argument("--envs", type=int, default=1, help="envs stepped from this process, one session each, "
+                       "with one Act and one Observe call per step for all")
+    p_run.add_argument("--vector", choices=MODES, default=None,
+                       help="with --envs > 1: async (a subprocess per env) or sync; default async for pixels, "
+                            "sync for vector observations")
     p_run.add_argument("--no-progress", action="store_true")
 
     sub.add_parser("status", help="print the server's status")
@@ -35,7 +41,11 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "status":
             print(client.status())
             return 0
-        env = make_env(args.env, **env_kwargs(args.env_arg))
+        kwargs = env_kwargs(args.env_arg)
+        if args.envs > 1:
+            env = make_vector_env(args.env, args.envs, kwargs, args.vector or default_mode(args.env, kwargs))
+        else:
+            env = make_env(args.env, **kwargs)
         summary = run(env, client, args.steps, seed=args.seed, eval=args.eval, progress=not args.no_progress)
         env.close()
         status = client.status()

@@ -4,6 +4,7 @@
                                               # (--repeat 5: median over 5 servers; --set act.poll_us=0)
     python -m reswm_client.bench throughput   # aggregate actions/s with 1, 8 and 32 concurrent clients
     python -m reswm_client.bench client-loop  # runner steps/s against raw env stepping with rendering
+    python -m reswm_client.bench vector       # actions/s from one process stepping 1, 8 and 32 envs
     python -m reswm_client.bench env-ranges   # largest |observation| and |reward| real envs produce
     python -m reswm_client.bench soak --minutes 30   # server RSS while clients churn sessions
     python -m reswm_client.bench all
@@ -30,6 +31,7 @@ from gymnasium.wrappers import TimeLimit
 from reswm_client.client import AgentClient
 from reswm_client.driver import Driver, RandomAgent
 from reswm_client.server import LocalServer
+from reswm_client.vector import VectorDriver, make_vector_env
 
 OBS = spaces.Box(0, 255, (64, 64, 3), np.uint8)
 ACT = spaces.Box(-1.0, 1.0, (6,), np.float32)
@@ -316,6 +318,70 @@ def soak(minutes: float, clients: int = 4, capacity: int = 20_000) -> None:
             t.join()
 
 
+def _vector_row(client: AgentClient, server_pid: int, env_id: str, env_args: dict, n: int, mode: str | None,
+                seconds: float) -> dict:
+    """One row: ``n`` envs stepped for ``seconds``, every action chosen by the server."""
+    from reswm_envs import make_env
+
+    envs = make_env(env_id, **env_args) if mode is None else make_vector_env(env_id, n, env_args, mode)
+    if mode is None:
+        driver = Driver(envs, client.open_session(envs.observation_space, envs.action_space))
+    else:
+        driver = VectorDriver(envs, client)
+    driver.reset(seed=0)
+    driver(steps=4 * n)  # warm: first passes at this batch size, subprocesses started
+    children = [p.pid for p in getattr(envs, "processes", [])]
+    st0 = client.status()
+    cpu0, env0, srv0 = time.process_time(), sum(map(_cpu_seconds, children)), _cpu_seconds(server_pid)
+    t0 = time.perf_counter()
+    steps0 = driver.steps
+    while time.perf_counter() - t0 < seconds:
+        driver(steps=n)
+    wall = time.perf_counter() - t0
+    steps = driver.steps - steps0
+    client_cpu = time.process_time() - cpu0 + sum(map(_cpu_seconds, children)) - env0
+    server_cpu = _cpu_seconds(server_pid) - srv0
+    st = client.status()
+    if mode is None:
+        driver.agent.close()
+    else:
+        driver.close()
+    envs.close()
+    passes = st.act_forward_passes - st0.act_forward_passes
+    return {"rate": steps / wall, "client_ms": client_cpu / steps * 1e3, "server_ms": server_cpu / steps * 1e3,
+            "batch": (st.act_items - st0.act_items) / max(passes, 1)}
+
+
+VECTOR_ENVS = (("CartPole-v1", {}), ("dmc/cartpole-swingup", {"obs_type": "state"}),
+               ("dmc/cartpole-swingup", {"obs_type": "pixels"}))
+
+
+def vector(preset: str, seconds: float, envs=VECTOR_ENVS, counts=(1, 8, 32)) -> None:
+    """Actions/s from one process stepping N envs (``VectorDriver``, one Act and one Observe
+    call per step for all N) against N = 1 stepped by the plain ``Driver``. The server never
+    trains here (prefill is out of reach), so the rates are of acting and stepping alone.
+    gymnasium's CartPole costs next to nothing to step; dm-control's cartpole costs its
+    physics and reward in Python, and from pixels its rendering."""
+    cores = len(os.sched_getaffinity(0))
+    args = ("--set", "train.prefill_steps=1000000000")
+    print(f"\n| env, preset {preset}, one client process, {seconds:.0f} s per row | envs | stepping | actions / s "
+          f"| vs N = 1 | sessions per forward pass | client CPU ms / step (with env subprocesses) "
+          f"| server CPU ms / step | CPU-bound ceiling, actions / s ({cores} cores) |")
+    print("|---|---:|---|---:|---:|---:|---:|---:|---:|")
+    for env_id, env_args in envs:
+        name = env_id + "".join(f", {v}" for v in env_args.values())
+        with LocalServer(preset=preset, args=args) as server, AgentClient(server.address) as client:
+            base = None
+            for n in counts:
+                for mode in [None] if n == 1 else ["sync", "async"]:
+                    r = _vector_row(client, server.proc.pid, env_id, env_args, n, mode, seconds)
+                    base = base or r["rate"]
+                    ceiling = cores * 1e3 / (r["client_ms"] + r["server_ms"])
+                    how = "Driver (one env)" if mode is None else f"VectorDriver, {mode}"
+                    print(f"| {name} | {n} | {how} | {r['rate']:.0f} | {r['rate'] / base:.1f}x | {r['batch']:.1f} "
+                          f"| {r['client_ms']:.2f} | {r['server_ms']:.2f} | {ceiling:.0f} |", flush=True)
+
+
 def frames(env_id: str, steps: int, out: str) -> None:
     """Writes ``steps`` rendered 64x64x3 frames of ``env_id`` under random actions, raw and
     one after another, for ``bench-replay --frames`` (how well real frames compress)."""
@@ -334,7 +400,8 @@ def frames(env_id: str, steps: int, out: str) -> None:
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("what", choices=["latency", "throughput", "client-loop", "env-ranges", "soak", "frames", "all"])
+    parser.add_argument("what", choices=["latency", "throughput", "client-loop", "vector", "env-ranges", "soak", "frames",
+                                                   "all"])
     parser.add_argument("--preset", default="cpu")
     parser.add_argument("--calls", type=int, default=1000, help="timed Acts per latency row")
     parser.add_argument("--repeat", type=int, default=1, help="latency: fresh servers to take the median over")
@@ -344,6 +411,7 @@ def main(argv=None) -> None:
     parser.add_argument("--loop-steps", type=int, default=1000)
     parser.add_argument("--range-steps", type=int, default=3000, help="env-ranges: agent steps per env")
     parser.add_argument("--minutes", type=float, default=30, help="soak: how long")
+    parser.add_argument("--seconds", type=float, default=10, help="vector: timed seconds per row")
     parser.add_argument("--env", default="dmc/cartpole-swingup", help="frames: whose frames")
     parser.add_argument("--out", default="/tmp/reswm-frames.u8", help="frames: where they go")
     a = parser.parse_args(argv)
@@ -353,6 +421,8 @@ def main(argv=None) -> None:
         throughput(a.preset, a.steps)
     if a.what in ("client-loop", "all"):
         client_loop(a.preset, a.loop_steps)
+    if a.what in ("vector", "all"):
+        vector(a.preset, a.seconds)
     if a.what == "env-ranges":
         env_ranges(a.range_steps)
     if a.what == "soak":

@@ -122,9 +122,14 @@ class Session:
             self._reopen()
             return 0
 
+    def reopen(self) -> None:
+        """A new session in place of this one, for the same env (this one is not closed)."""
+        self.id = self.client.open_session(self.observation_space, self.action_space, eval=self._eval).id
+        self.last = None
+
     def _reopen(self) -> None:
         old = self.id
-        self.id = self.client.open_session(self.observation_space, self.action_space, eval=self._eval).id
+        self.reopen()
         _log.warning("the agent server restarted: session %d is gone, reopened as session %d "
                      "(the episode in progress starts again)", old, self.id)
 

@@ -44,6 +44,7 @@ class Episode:
     ret: float
     length: int
     index: int  # episodes this driver finished before it
+    env: int = 0  # which of a vector driver's envs it ran in
 
 
 class RandomAgent:

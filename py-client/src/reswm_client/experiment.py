@@ -37,6 +37,7 @@ from reswm_client.driver import Driver, Episode, RandomAgent
 from reswm_client.metrics import control_metrics
 from reswm_client.runner import env_kwargs
 from reswm_client.server import LocalServer
+from reswm_client.vector import VectorDriver, default_mode, make_vector_env
 from reswm_envs import make_env
 
 VARIANTS = ("full", "absolute", "no-odl", "no-reg", "plain")
@@ -55,6 +56,7 @@ class RunSpec:
     random_episodes: int = 5
     overrides: list[str] = field(default_factory=list)
     agent: str = "dreamer"
+    envs: int = 1  # training envs stepped together (one session each); evaluation uses one
 
     def folder(self, root: pathlib.Path, name: str) -> pathlib.Path:
         slug = self.env.replace("/", "-") + "".join(f"-{k}={v}" for k, v in sorted(self.env_args.items()))
@@ -107,7 +109,7 @@ def _resume_point(spec: RunSpec, folder: pathlib.Path) -> list[dict] | None:
     (what came after it is done again); None where there is nothing to resume."""
     try:
         # (runs written before the agent field were of the world model)
-        if {"agent": "dreamer", **json.loads((folder / "run.json").read_text())} != asdict(spec):
+        if {"agent": "dreamer", "envs": 1, **json.loads((folder / "run.json").read_text())} != asdict(spec):
             return None
         lines = (folder / "metrics.jsonl").read_text().splitlines()
     except (OSError, ValueError):
@@ -163,8 +165,11 @@ def run_one(spec: RunSpec, folder: pathlib.Path, progress=print) -> dict:
         (folder / "config.toml").write_text(client.status().config_toml)
         start = time.monotonic() - (evals[-1]["wall_s"] if evals else 0.0)
         waited = evals[-1]["waited_s"] if evals else 0.0
-        agent = client.open_session(env.observation_space, env.action_space)
-        driver = Driver(env, agent)
+        if spec.envs > 1:
+            train_envs = make_vector_env(spec.env, spec.envs, spec.env_args, default_mode(spec.env, spec.env_args))
+            driver = VectorDriver(train_envs, client)
+        else:
+            driver = Driver(env, client.open_session(env.observation_space, env.action_space))
 
         @driver.on_episode
         def train_episode(ep: Episode) -> None:
@@ -206,9 +211,14 @@ def run_one(spec: RunSpec, folder: pathlib.Path, progress=print) -> dict:
             if steps >= spec.steps:
                 break
             driver(steps=min(spec.eval_every, spec.steps - steps))
-        agent.close()
+        if spec.envs > 1:
+            driver.close()
+        else:
+            driver.agent.close()
         final = client.status()
         seconds = time.monotonic() - start
+    if spec.envs > 1:
+        train_envs.close()
     metrics.close()
     last = evals[-1]
     summary = {
@@ -243,6 +253,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--eval-episodes", type=int, default=3)
     p.add_argument("--random-episodes", type=int, default=5)
     p.add_argument("--parallel", type=int, default=1, help="runs side by side (each has its own server)")
+    p.add_argument("--envs", type=int, default=1, help="training envs per run, stepped together from one process")
     args = p.parse_args(argv)
 
     variants = [v.strip() for v in args.variants.split(",")]
@@ -252,7 +263,7 @@ def main(argv: list[str] | None = None) -> int:
     env_args = env_kwargs(args.env_arg)
     specs = [
         RunSpec(env, env_args, v, int(seed), args.preset, args.steps, args.eval_every, args.eval_episodes,
-                args.random_episodes, args.set, args.agent)
+                args.random_episodes, args.set, args.agent, args.envs)
         # Seed-major: a sweep stopped part-way has every variant for its first seeds.
         for env in args.env for seed in args.seeds.split(",") for v in variants
     ]

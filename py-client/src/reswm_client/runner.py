@@ -1,4 +1,4 @@
-"""Drives a gymnasium env against the agent server, with a progress bar."""
+"""Drives a gymnasium env, or a vector env of many, against the agent server, with a progress bar."""
 from __future__ import annotations
 
 import ast
@@ -10,6 +10,7 @@ from tqdm import tqdm
 
 from reswm_client.client import AgentClient
 from reswm_client.driver import Driver, Episode, Step
+from reswm_client.vector import VectorDriver, VectorStep
 
 
 def env_kwargs(pairs: list[str]) -> dict:
@@ -49,7 +50,7 @@ class Summary:
 
 
 def run(
-    env: gym.Env,
+    env: gym.Env | gym.vector.VectorEnv,
     client: AgentClient,
     steps: int,
     *,
@@ -57,23 +58,30 @@ def run(
     eval: bool = False,
     progress: bool = True,
 ) -> Summary:
-    """Steps ``env`` for ``steps`` agent steps. An episode the budget cuts short is left
-    out of the returns (the server stores it as truncated when the session closes)."""
-    agent = client.open_session(env.observation_space, env.action_space, eval=eval)
+    """Steps ``env`` for ``steps`` agent steps (summed over the envs of a vector env, each
+    its own session). An episode the budget cuts short is left out of the returns (the
+    server stores it as truncated when the session closes)."""
+    if isinstance(env, gym.vector.VectorEnv):
+        driver = VectorDriver(env, client, eval=eval)
+        close = driver.close
+    else:
+        agent = client.open_session(env.observation_space, env.action_space, eval=eval)
+        driver = Driver(env, agent)
+        close = agent.close
     summary = Summary()
     bar = tqdm(total=steps, unit="step", disable=not progress, dynamic_ncols=True)
-    driver = Driver(env, agent)
 
     @driver.on_step
-    def count(step: Step) -> None:
-        summary.env_steps += 1
-        bar.update(1)
+    def count(step: Step | VectorStep) -> None:
+        n = len(step.rewards) if isinstance(step, VectorStep) else 1
+        summary.env_steps += n
+        summary.policy_version = step.policy_version if isinstance(step, VectorStep) else agent.last.policy_version
+        bar.update(n)
 
     @driver.on_episode
     def report(ep: Episode) -> None:
         summary.episodes += 1
         summary.returns.append(ep.ret)
-        summary.policy_version = agent.last.policy_version
         bar.set_postfix(ret=f"{ep.ret:.1f}", mean=f"{summary.mean_return:.1f}", eps=summary.episodes,
                         v=summary.policy_version)
 
@@ -83,8 +91,6 @@ def run(
         driver(steps=steps)
     finally:
         bar.close()
-        agent.close()
+        close()
     summary.seconds = time.monotonic() - start
-    if agent.last is not None:
-        summary.policy_version = agent.last.policy_version
     return summary
