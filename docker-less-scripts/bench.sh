@@ -44,6 +44,9 @@ out=docker-less-scripts/results/bench/bench.md
     .venv/bin/python -m reswm_client.bench throughput
     .venv/bin/python -m reswm_client.bench client-loop
     echo
+    echo "## Many envs from one process (python -m reswm_client.bench vector)"
+    .venv/bin/python -m reswm_client.bench vector
+    echo
     echo "## Replay (bench-replay)"
     echo
     "$bin/bench-replay"

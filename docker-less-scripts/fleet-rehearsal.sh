@@ -10,9 +10,10 @@ set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
 if [ -z "${RESWM_FLEET_NETNS:-}" ]; then
-    exec unshare --net env RESWM_FLEET_NETNS=1 bash "$0" "$@"
+    exec unshare --net --pid --fork --mount-proc env RESWM_FLEET_NETNS=1 bash "$0" "$@"
 fi
 ip link set lo up
+unset RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER  # (one-machine mode: it refuses more nodes)
 py=.venv/bin/python
 ray() { "$py" -c 'import sys; from ray.scripts.scripts import main; sys.argv[0] = "ray"; sys.exit(main())' "$@"; }
 tmp=$(mktemp -d /tmp/reswm-fleet.XXXXXX)
@@ -28,9 +29,10 @@ trap cleanup EXIT
 export RAY_AUTH_MODE=token RAY_AUTH_TOKEN="$("$py" -c 'import secrets; print(secrets.token_hex(32))')"
 echo "== ray start: a head and two nodes, 1 CPU each, on 127.0.0.1"
 ray start --head --node-ip-address=127.0.0.1 --port=6390 --num-cpus=1 --include-dashboard=false \
-    --disable-usage-stats --temp-dir="$tmp/ray" > "$tmp/head.log" 2>&1
+    --disable-usage-stats --temp-dir="$tmp/ray" > "$tmp/head.log" 2>&1 || { cat "$tmp/head.log"; exit 1; }
 for _ in 1 2; do
-    ray start --address=127.0.0.1:6390 --node-ip-address=127.0.0.1 --num-cpus=1 > "$tmp/node.log" 2>&1
+    ray start --address=127.0.0.1:6390 --node-ip-address=127.0.0.1 --num-cpus=1 > "$tmp/node.log" 2>&1 ||
+        { cat "$tmp/node.log"; exit 1; }
 done
 
 echo "== agent-server on 127.0.0.1:50051 with a token"
