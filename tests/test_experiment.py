@@ -35,6 +35,7 @@ def test_sweep_writes_run_folders_resumes_and_reports(tmp_path, capsys):
             assert ep["smoothness"] >= 0 and ep["energy"] >= 0 and ep["mean_abs_change"] >= 0
         assert evals[-1]["gradient_steps"] > 0
         assert (folder / "ckpt" / "latest").exists()
+        assert list((folder / "tb").glob("events.out.tfevents.*"))  # the server's TensorBoard events
 
     # A second call repeats nothing; a run without its summary is done again, alone.
     stamps = {p: p.stat().st_mtime_ns for p in summaries}

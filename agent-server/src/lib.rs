@@ -2,8 +2,10 @@
 //! residual-action world model.
 pub mod agent;
 pub mod auth;
+pub mod board;
 pub mod checkpoint;
 pub mod config;
+pub mod control;
 pub mod engine;
 pub mod error;
 pub mod learn;

@@ -78,6 +78,16 @@ struct Args {
     #[arg(long)]
     replay_dir: Option<PathBuf>,
 
+    /// Folder for TensorBoard event files: losses, train ratio, gradient steps/s, Act
+    /// latency, replay size, and every training episode's return, length and control
+    /// metrics (`tensorboard --logdir DIR`).
+    #[arg(long)]
+    logdir: Option<PathBuf>,
+
+    /// Seconds between TensorBoard writes (with --logdir).
+    #[arg(long, default_value_t = 10.0)]
+    log_every_s: f64,
+
     /// Print the resolved config as TOML and exit.
     #[arg(long)]
     print_config: bool,
@@ -138,6 +148,11 @@ fn run() -> Result<()> {
         replay_dir: args.replay_dir,
         token,
         max_message_bytes: args.max_message_bytes,
+        logdir: args.logdir,
+        log_every: std::time::Duration::try_from_secs_f64(args.log_every_s)
+            .ok()
+            .filter(|d| !d.is_zero())
+            .context("--log-every-s must be a positive number of seconds")?,
     };
     let runtime =
         tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().context("tokio runtime")?;

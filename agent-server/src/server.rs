@@ -18,6 +18,7 @@ use crate::agent::dreamer::Dreamer;
 use crate::agent::sac::Sac;
 use crate::agent::{Agent, Learner};
 use crate::auth;
+use crate::board::Board;
 use crate::checkpoint;
 use crate::config::AgentKind;
 use crate::config::Config;
@@ -45,11 +46,22 @@ pub struct Options {
     pub token: Option<String>,
     /// Largest request decoded; bigger ones get OUT_OF_RANGE.
     pub max_message_bytes: usize,
+    /// Where TensorBoard event files go (none without it), and how often they are written.
+    pub logdir: Option<PathBuf>,
+    pub log_every: Duration,
 }
 
 impl Options {
     pub fn new(cfg: Config) -> Self {
-        Options { cfg, checkpoint_dir: None, replay_dir: None, token: None, max_message_bytes: 64 << 20 }
+        Options {
+            cfg,
+            checkpoint_dir: None,
+            replay_dir: None,
+            token: None,
+            max_message_bytes: 64 << 20,
+            logdir: None,
+            log_every: Duration::from_secs(10),
+        }
     }
 }
 
@@ -67,6 +79,7 @@ pub struct Server {
     pub replay: Arc<Mutex<Replay>>,
     trainer: Trainer,
     acting: JoinHandle<()>,
+    board: Option<Board>,
 }
 
 impl Server {
@@ -82,6 +95,7 @@ impl Server {
     fn start_agent<A: Agent>(options: Options) -> Result<Server> {
         let cfg = &options.cfg;
         let stats = Arc::new(Stats::default());
+        let board = options.logdir.as_deref().map(|d| Board::start(d, options.log_every, stats.clone())).transpose()?;
         let publication = Arc::new(Publication::default());
         if let Some(dir) = &options.checkpoint_dir {
             let removed = checkpoint::clean(dir);
@@ -121,14 +135,14 @@ impl Server {
         let name = cfg.agent.name();
         let service =
             AgentService::new(engine, handle, stats.clone(), cfg.clone(), name, limiter, options.token.is_some());
-        Ok(Server { service, options, stats, replay, trainer, acting })
+        Ok(Server { service, options, stats, replay, trainer, acting, board })
     }
 
     /// Serves until `shutdown`, then stops accepting calls, lets the trainer finish its
     /// step and write its final checkpoint, and joins both threads. Logs
     /// `listening on ADDR` (tests and scripts wait for that line) once ready.
     pub async fn serve(self, listener: TcpListener, shutdown: impl Future<Output = ()>) -> Result<()> {
-        let Server { service, options, stats, trainer, acting, .. } = self;
+        let Server { service, options, stats, trainer, acting, board, .. } = self;
         let (health, health_service) = tonic_health::server::health_reporter();
         let stall = Duration::from_secs(options.cfg.train.stall_s);
         let reporting = tokio::spawn(report_health(health, stats, stall));
@@ -153,10 +167,17 @@ impl Server {
                 "the trainer did not stop within {} s (train.stall_s): exiting without its final checkpoint",
                 limit.as_secs()
             );
+            if let Some(board) = board {
+                board.stop();
+            }
             served.context("serving")?;
             return Ok(());
         }
         let acting = acting.join();
+        // Last: it writes what the trainer's final steps left.
+        if let Some(board) = board {
+            board.stop();
+        }
         served.context("serving")?;
         if acting.is_err() {
             anyhow::bail!("the acting thread panicked");

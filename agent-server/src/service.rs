@@ -88,6 +88,7 @@ impl Agent for AgentService {
     }
 
     async fn act(&self, request: Request<pb::ActRequest>) -> Result<Response<pb::ActReply>, Status> {
+        let start = std::time::Instant::now();
         let items = request
             .into_inner()
             .items
@@ -107,6 +108,7 @@ impl Agent for AgentService {
                 policy_version: a.version,
             })
             .collect();
+        self.stats.note_act(start.elapsed());
         Ok(Response::new(pb::ActReply { actions }))
     }
 

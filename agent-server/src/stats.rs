@@ -1,7 +1,7 @@
 //! Metrics shared by the service, the acting engine and the trainer. Status reads them
 //! without waiting on either thread.
 use std::collections::BTreeMap;
-use std::sync::atomic::{AtomicU32, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
 use std::sync::Mutex;
 
 use crate::checkpoint::{Component, State};
@@ -36,7 +36,36 @@ pub struct Stats {
     /// When the trainer thread last came round its loop (ms since the Unix epoch; 0: not yet).
     pub trainer_alive_ms: AtomicU64,
     pub spec: Mutex<Option<EnvSpec>>,
+    /// Whether a TensorBoard writer runs (`--logdir`): only then is `pending` filled.
+    pub board_on: AtomicBool,
+    pub pending: Mutex<Pending>,
 }
+
+/// What happened since the TensorBoard writer last wrote: per-step losses, Act handling
+/// times and finished episodes. Bounded: past the caps, more is dropped until it drains.
+#[derive(Debug, Default)]
+pub struct Pending {
+    /// Sum and count of each loss term over the gradient steps.
+    pub losses: BTreeMap<String, (f64, u32)>,
+    /// Server-side handling time of each Act call, ms.
+    pub act_ms: Vec<f32>,
+    pub episodes: Vec<EpisodeRecord>,
+}
+
+/// A stored episode (or chunk), for TensorBoard.
+#[derive(Debug, Clone)]
+pub struct EpisodeRecord {
+    /// Env steps ingested when it was stored.
+    pub at: u64,
+    pub ret: f64,
+    pub len: usize,
+    /// `a_t`, `[len, dim]` row-major.
+    pub actions: Vec<f32>,
+    pub dim: usize,
+}
+
+const PENDING_ACTS: usize = 100_000;
+const PENDING_EPISODES: usize = 10_000;
 
 #[derive(Debug, Clone)]
 pub struct TrainerStatus {
@@ -86,6 +115,40 @@ impl Stats {
             (false, _) => Some(format!("checkpoint: {checkpoint}")),
             (true, false) => Some(format!("replay log: {log}")),
         }
+    }
+
+    fn pending(&self) -> Option<std::sync::MutexGuard<'_, Pending>> {
+        self.board_on.load(Ordering::Relaxed).then(|| self.pending.lock().expect("stats lock"))
+    }
+
+    pub fn note_losses(&self, terms: &BTreeMap<String, f64>) {
+        if let Some(mut p) = self.pending() {
+            for (k, v) in terms {
+                let e = p.losses.entry(k.clone()).or_insert((0.0, 0));
+                *e = (e.0 + v, e.1 + 1);
+            }
+        }
+    }
+
+    pub fn note_act(&self, took: std::time::Duration) {
+        if let Some(mut p) = self.pending() {
+            if p.act_ms.len() < PENDING_ACTS {
+                p.act_ms.push(took.as_secs_f32() * 1e3);
+            }
+        }
+    }
+
+    pub fn note_episode(&self, episode: impl FnOnce() -> EpisodeRecord) {
+        if let Some(mut p) = self.pending() {
+            if p.episodes.len() < PENDING_EPISODES {
+                p.episodes.push(episode());
+            }
+        }
+    }
+
+    /// Everything pending, taken.
+    pub fn take_pending(&self) -> Pending {
+        std::mem::take(&mut *self.pending.lock().expect("stats lock"))
     }
 
     /// The trainer thread is going round its loop now.

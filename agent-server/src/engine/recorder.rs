@@ -9,7 +9,7 @@ use crate::learn::replay::log::{Record, Steps};
 use crate::learn::replay::writer::LogWriter;
 use crate::learn::replay::{Carried, Episode, EpisodeBuilder, Frames, Replay};
 use crate::spec::{ObsSpec, RawObs};
-use crate::stats::Stats;
+use crate::stats::{EpisodeRecord, Stats};
 
 pub struct Recorder {
     episode: EpisodeBuilder,
@@ -135,6 +135,17 @@ impl Store {
                 carried: if done.flushed == 0 { ep.carried.clone() } else { None },
             });
         }
+        self.stats.note_episode(|| {
+            let ep = &done.episode;
+            let dim = ep.actions.len().checked_div(ep.len()).unwrap_or(0);
+            EpisodeRecord {
+                at: self.steps_ingested(),
+                ret: ep.rewards.iter().map(|&r| f64::from(r)).sum(),
+                len: ep.len(),
+                actions: ep.actions.clone(),
+                dim,
+            }
+        });
         let mut replay = self.replay.lock().expect("replay lock");
         replay.add(done.episode);
         self.stats.count_replay(&replay);

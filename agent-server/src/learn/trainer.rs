@@ -322,6 +322,7 @@ fn run<A: Agent>(sh: &Shared, resumed: Option<Run<A::Learner>>, rx: Receiver<Req
             status.message = format!("gradient step {steps}");
             status.losses = terms;
         }
+        sh.stats.note_losses(&sh.stats.trainer.lock().expect("stats lock").losses);
         if steps.is_multiple_of(t.publish_every.max(1)) {
             sh.publish(r);
         }

@@ -9,9 +9,9 @@ episode ends) while the server's limiter says the trainer is behind its train ra
 server itself never makes an Act wait for training.
 
 A run folder, ``<root>/<name>/<env>/<variant>/seed<k>/``, holds run.json (what was asked),
-config.toml (the server's resolved config), metrics.jsonl (train episodes; per
-evaluation: every episode's return, length and control metrics, and the first episode's
-action trace), ckpt/, server.log, and summary.json, written last. A sweep run again skips
+config.toml (the server's resolved config), metrics.jsonl (train episodes; per evaluation:
+every episode's return, length and control metrics, and the first episode's action trace),
+ckpt/, tb/ (the server's TensorBoard events), server.log, and summary.json, written last. A sweep run again skips
 every run that has its summary.json and starts the others afresh (replay is not
 checkpointed, so a half-done run cannot continue exactly).
 
@@ -157,7 +157,7 @@ def run_one(spec: RunSpec, folder: pathlib.Path, progress=print) -> dict:
     if evals:
         log({"type": "resume", "agent_steps": base, "env_steps": base * repeat, "wall_s": evals[-1]["wall_s"]})
     args = ["--seed", str(spec.seed), "--agent", spec.agent, "--variant", spec.variant,
-            "--checkpoint-dir", str(folder / "ckpt")]
+            "--checkpoint-dir", str(folder / "ckpt"), "--logdir", str(folder / "tb")]
     for s in spec.overrides:
         args += ["--set", s]
     with LocalServer(preset=spec.preset, args=tuple(args), log_path=folder / "server.log") as server, \
