@@ -36,6 +36,8 @@ def test_sweep_writes_run_folders_resumes_and_reports(tmp_path, capsys):
         assert evals[-1]["gradient_steps"] > 0
         assert (folder / "ckpt" / "latest").exists()
         assert list((folder / "tb").glob("events.out.tfevents.*"))  # the server's TensorBoard events
+        assert sorted(p.name for p in (folder / "openl").glob("*.png")) == [
+            "step0000000.png", "step0000125.png", "step0000250.png"]
 
     # A second call repeats nothing; a run without its summary is done again, alone.
     stamps = {p: p.stat().st_mtime_ns for p in summaries}

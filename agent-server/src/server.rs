@@ -249,7 +249,7 @@ fn name_unimplemented<B>(mut response: http::Response<B>) -> http::Response<B> {
             "grpc-message",
             http::HeaderValue::from_static(
                 "unknown method: this server serves reswm.v1.Agent (OpenSession, CloseSession, Act, Observe, \
-                 Status, SaveCheckpoint, LoadCheckpoint) and grpc.health.v1.Health (Check, Watch)",
+                 Status, SaveCheckpoint, LoadCheckpoint, Predict) and grpc.health.v1.Health (Check, Watch)",
             ),
         );
     }

@@ -4,9 +4,10 @@ use std::sync::Arc;
 
 use tonic::{Request, Response, Status};
 
+use crate::agent::Taken;
 use crate::checkpoint;
 use crate::config::Config;
-use crate::engine::{Command, EngineHandle, TransitionIn};
+use crate::engine::{Command, EngineHandle, PredictIn, TransitionIn};
 use crate::error::Error;
 use crate::learn::limiter::Limiter;
 use crate::learn::trainer::{Request as TrainerRequest, TrainerHandle};
@@ -197,5 +198,31 @@ impl Agent for AgentService {
         self.trainer_alive()?;
         let model_version = self.trainer.call(|reply| TrainerRequest::Load { path, reply }).await?;
         Ok(Response::new(pb::LoadCheckpointReply { model_version }))
+    }
+
+    async fn predict(&self, request: Request<pb::PredictRequest>) -> Result<Response<pb::PredictReply>, Status> {
+        let req = request.into_inner();
+        let obs = req
+            .observations
+            .into_iter()
+            .enumerate()
+            .map(|(t, o)| raw_obs(Some(o), &format!("observations[{t}]")))
+            .collect::<Result<Vec<_>, Error>>()?;
+        let taken = req.steps.into_iter().map(|s| Taken { action: s.action, residual: s.residual }).collect();
+        let request = PredictIn { obs, taken, context: req.context as usize };
+        let out = self.engine.call(|reply| Command::Predict { request, reply }).await?;
+        let shape = out.shape;
+        let observations = if out.uint8.is_empty() {
+            out.float
+                .into_iter()
+                .map(|v| pb::Observation { shape: shape.clone(), float_data: v, ..Default::default() })
+                .collect()
+        } else {
+            out.uint8
+                .into_iter()
+                .map(|v| pb::Observation { shape: shape.clone(), uint8_data: v, ..Default::default() })
+                .collect()
+        };
+        Ok(Response::new(pb::PredictReply { observations, error: out.errors, model_version: out.version }))
     }
 }

@@ -6,13 +6,13 @@ use std::collections::BTreeMap;
 use anyhow::Result;
 use tch::{nn, Device, Kind, Tensor};
 
-use super::{to_vec, Agent, Choice, Learner, Policy, Sampling, Step};
+use super::{to_vec, Agent, Choice, Learner, Policy, Prediction, Sampling, Step, Taken};
 use crate::checkpoint::Component;
 use crate::config::Config;
 use crate::learn::learner::DreamerLearner;
 use crate::learn::replay::{assemble, Batch, Episode};
 use crate::model::rssm::State;
-use crate::model::{self, Prepared, ResWm};
+use crate::model::{self, openloop, Prepared, ResWm};
 use crate::publish::Snapshot;
 use crate::spec::{EnvSpec, ObsSpec};
 
@@ -152,6 +152,29 @@ impl Policy for DreamerPolicy {
                 }
             })
             .collect()
+    }
+
+    fn predict(&self, obs: &Tensor, taken: &[Taken], context: usize) -> Result<Prediction, String> {
+        let (m, device) = (&self.model, self.device);
+        let a = m.spec.action.dim();
+        let rows = |f: fn(&Taken) -> &Vec<f32>| {
+            let flat: Vec<f32> = taken.iter().flat_map(|t| f(t).iter().copied()).collect();
+            Tensor::from_slice(&flat).view([taken.len() as i64, a]).to_device(device)
+        };
+        let (actions, residuals) = (rows(|t| &t.action), rows(|t| &t.residual));
+        // a_{t−1}: zero before the first step.
+        let prev = Tensor::cat(&[Tensor::zeros([1, a], (Kind::Float, device)), actions.shallow_clone()], 0).narrow(
+            0,
+            0,
+            taken.len() as i64,
+        );
+        tch::no_grad(|| {
+            let inputs = m.actor.transition_input(&actions, &residuals, &prev);
+            let decoded = m.open_loop(obs, &inputs, context as i64);
+            let truth = crate::model::nets::preprocess(obs, &m.spec.obs);
+            let errors = openloop::step_errors(&decoded, &truth);
+            Ok(Prediction { obs: openloop::to_raw(&decoded, &m.spec.obs), errors })
+        })
     }
 
     /// The prior `p(s_{t+1} | s_t, u_t)` and `f'(o_t)`.

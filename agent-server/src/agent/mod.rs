@@ -70,6 +70,26 @@ pub trait Policy: Sized {
     /// Work for these sessions' next steps that needs nothing new from their envs, done
     /// once the replies are out, while the clients step their envs.
     fn prepare(&self, _memories: Vec<&mut Self::Memory>) {}
+    /// The world model's open-loop prediction (`model/openloop.rs`): `obs` `[T, ...]` from
+    /// an episode's start, `taken` the actions at the first `T − 1` of them (`a_t` and the
+    /// residual Act reported), `context` observed. Agents without a decoder say why not.
+    fn predict(&self, _obs: &Tensor, _taken: &[Taken], _context: usize) -> Result<Prediction, String> {
+        Err("this agent has no observation model to predict with (the world model has: --agent dreamer)".into())
+    }
+}
+
+/// One action taken, as `Act` answered it: `a_t` and `δa_t`.
+#[derive(Debug, Clone)]
+pub struct Taken {
+    pub action: Vec<f32>,
+    pub residual: Vec<f32>,
+}
+
+/// Decoded observations `[T, ...]` in raw units (uint8 frames HWC, or float vectors), and
+/// each step's mean squared error against the truth (frames on [0, 1]'s scale).
+pub struct Prediction {
+    pub obs: Tensor,
+    pub errors: Vec<f32>,
 }
 
 /// What one gradient step replays.

@@ -96,6 +96,7 @@ mod tests {
                 Command::Close { .. } => "close",
                 Command::Act { .. } => "act",
                 Command::Observe { .. } => "observe",
+                Command::Predict { .. } => "predict",
             });
             // The observed session may act again.
             for s in &mut self.awaiting_observe {

@@ -7,9 +7,11 @@
 //! - `session.rs`: the session state machine (Open, Act/Observe alternating, Close) and
 //!   the reclaiming of idle sessions;
 //! - `acting.rs`: the policy with its weights, and a batch of `Act`s through it;
-//! - `recorder.rs`: each training session's episode, step by step, into replay.
+//! - `recorder.rs`: each training session's episode, step by step, into replay;
+//! - `predict.rs`: the model's open-loop prediction over an episode a client sends.
 mod acting;
 mod batching;
+mod predict;
 mod recorder;
 mod session;
 
@@ -28,6 +30,7 @@ use crate::publish::{Publication, Snapshot};
 use crate::spec::{EnvSpec, RawObs};
 use acting::Acting;
 use batching::Host;
+pub use predict::{PredictIn, PredictOut};
 pub use recorder::Store;
 use session::Sessions;
 
@@ -74,6 +77,10 @@ pub enum Command {
     Observe {
         items: Vec<TransitionIn>,
         reply: Reply<u64>,
+    },
+    Predict {
+        request: PredictIn,
+        reply: Reply<PredictOut>,
     },
 }
 
@@ -211,6 +218,9 @@ impl<A: Agent> Host for Engine<A> {
             }
             Command::Observe { items, reply } => {
                 let _ = reply.send(self.observe(items));
+            }
+            Command::Predict { request, reply } => {
+                let _ = reply.send(self.predict(request));
             }
         }
     }

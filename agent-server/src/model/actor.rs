@@ -117,14 +117,12 @@ impl Actor {
                 (action, reported)
             }
         };
-        let input = residual::transition_input(
-            &action,
-            &residual,
-            prev_action,
-            self.discrete,
-            self.residual,
-            self.prev_in_transition,
-        );
+        let input = self.transition_input(&action, &residual, prev_action);
         Choice { action, residual, input }
+    }
+
+    /// `u_t` of an action taken: `a_t`, the residual the reply reported, `a_{t−1}`.
+    pub fn transition_input(&self, action: &Tensor, residual: &Tensor, prev_action: &Tensor) -> Tensor {
+        residual::transition_input(action, residual, prev_action, self.discrete, self.residual, self.prev_in_transition)
     }
 }

@@ -4,6 +4,7 @@ pub mod actor;
 pub mod attention;
 pub mod nets;
 pub mod odl;
+pub mod openloop;
 pub mod residual;
 pub mod rssm;
 pub mod sac;

@@ -78,6 +78,13 @@ def encode_obs(obs: np.ndarray) -> pb.Observation:
     return pb.Observation(shape=list(obs.shape), float_data=obs.astype(np.float32).ravel().tolist())
 
 
+def decode_obs(obs: pb.Observation) -> np.ndarray:
+    """The inverse of ``encode_obs``."""
+    if obs.uint8_data:
+        return np.frombuffer(obs.uint8_data, dtype=np.uint8).reshape(tuple(obs.shape))
+    return np.asarray(obs.float_data, dtype=np.float32).reshape(tuple(obs.shape))
+
+
 def _restarted(err: grpc.RpcError) -> bool:
     """The server no longer knows the session because it restarted since it was opened."""
     return err.code() == grpc.StatusCode.NOT_FOUND and "not of this server's run" in (err.details() or "")
@@ -218,6 +225,22 @@ class AgentClient:
             transitions.append(t)
         reply = self._stub.Observe(pb.ObserveRequest(transitions=transitions), timeout=self.timeout)
         return int(reply.steps_ingested)
+
+    def predict(self, observations: Sequence[np.ndarray], actions: Sequence[Action], context: int
+                ) -> tuple[np.ndarray, np.ndarray, int]:
+        """The world model's open-loop prediction over an episode's start: ``observations``
+        o_0 … o_{T−1}, ``actions`` what Act answered at the first T − 1 of them, the first
+        ``context`` observed. Returns the model's observations [T, ...] (reconstructions,
+        then predictions), each step's mean squared error and the model version."""
+        request = pb.PredictRequest(
+            observations=[encode_obs(o) for o in observations],
+            steps=[pb.PredictStep(action=a.action.ravel().tolist(), residual=a.residual.ravel().tolist())
+                   for a in actions],
+            context=context,
+        )
+        reply = self._stub.Predict(request, timeout=self.timeout)
+        frames = np.stack([decode_obs(o) for o in reply.observations])
+        return frames, np.asarray(reply.error, dtype=np.float32), int(reply.model_version)
 
     def status(self) -> pb.StatusReply:
         return self._stub.Status(pb.StatusRequest(), timeout=self.timeout)

@@ -11,9 +11,9 @@ server itself never makes an Act wait for training.
 A run folder, ``<root>/<name>/<env>/<variant>/seed<k>/``, holds run.json (what was asked),
 config.toml (the server's resolved config), metrics.jsonl (train episodes; per evaluation:
 every episode's return, length and control metrics, and the first episode's action trace),
-ckpt/, tb/ (the server's TensorBoard events), server.log, and summary.json, written last. A sweep run again skips
-every run that has its summary.json and starts the others afresh (replay is not
-checkpointed, so a half-done run cannot continue exactly).
+ckpt/, tb/ (the server's TensorBoard events), openl/ (the world model's open-loop
+prediction at each evaluation, a PNG), server.log, and summary.json, written last. A
+sweep run again skips every run that has its summary.json and resumes the others (below).
 
 Determinism: env seeds, the server's seed and replay sampling follow ``--seeds``; the
 acting and training threads run side by side, so which weights choose an action depends
@@ -32,6 +32,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from reswm_client import predict as openl
 from reswm_client.client import AgentClient
 from reswm_client.driver import Driver, Episode, RandomAgent
 from reswm_client.metrics import control_metrics
@@ -183,6 +184,10 @@ def run_one(spec: RunSpec, folder: pathlib.Path, progress=print) -> dict:
             steps = base + driver.steps
             if not (evals and evals[-1]["agent_steps"] == steps):  # else logged before a stop
                 episodes = evaluate(client, eval_env, spec.eval_episodes, seed=10_000 + steps)
+                if spec.agent == "dreamer":  # the world model's open-loop prediction, as a PNG
+                    seen, taken = openl.record(client, eval_env, openl.STEPS, seed=10_000 + steps)
+                    openl.predict_episode(client, seen, taken, folder / "openl" / f"step{steps:07d}.png",
+                                          title=f"{spec.env} {spec.variant} seed {spec.seed}, step {steps}")
                 s = client.status()
                 elapsed = time.monotonic() - start
                 row = {
