@@ -1,44 +1,63 @@
 #!/usr/bin/env bash
-# The main job: set up if needed, start the agent server, drive the default task
-# with the default agent, stop the server cleanly.
+# The main job: set up if needed, then train the default agent on the default task and
+# show it learning. By default ResWM (variant full) on dm-control cartpole-swingup from
+# proprioceptive state, 6000 agent steps (~15 min on 2 cores): a progress bar, an
+# evaluation line every 1000 steps, and at the end a curve PNG and a TensorBoard folder.
 #
-#   docker-less-scripts/train.sh [--steps N] [--env ID] [--preset NAME] [--port P] [-- server args...]
+#   docker-less-scripts/train.sh [--pixels] [--env ID] [--steps N] [--eval-every N]
+#                                [--preset NAME] [--variant V] [--agent A] [--seed S]
+#                                [--name NAME] [--root DIR] [-- config overrides, e.g. train.train_ratio=64]
+#
+# --pixels: 64x64 frames instead (preset cpu, 20000 steps: hours here, see README).
+# Runs go to DIR/NAME/ (default runs/train/); a finished one is kept and skipped, an
+# unfinished one resumes.
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
 
-steps=5000 env="dmc/cartpole-swingup" preset="cpu" port=50051 server_args=()
+env="dmc/cartpole-swingup" obs=state steps="" every="" preset="" variant=full agent=dreamer seed=0 name=train out=runs sets=()
 while [ $# -gt 0 ]; do
     case "$1" in
-        --steps) steps="$2"; shift 2 ;;
+        --pixels) obs=pixels; shift ;;
         --env) env="$2"; shift 2 ;;
+        --steps) steps="$2"; shift 2 ;;
+        --eval-every) every="$2"; shift 2 ;;
         --preset) preset="$2"; shift 2 ;;
-        --port) port="$2"; shift 2 ;;
-        --) shift; server_args=("$@"); break ;;
-        -h|--help) sed -n '2,6p' "$0"; exit 0 ;;
+        --variant) variant="$2"; shift 2 ;;
+        --agent) agent="$2"; shift 2 ;;
+        --seed) seed="$2"; shift 2 ;;
+        --name) name="$2"; shift 2 ;;
+        --root) out="$2"; shift 2 ;;
+        --) shift; while [ $# -gt 0 ]; do [ "$1" = --set ] && shift; sets+=(--set "$1"); shift; done ;;
+        -h|--help) sed -n '2,14p' "$0"; exit 0 ;;
         *) echo "train.sh: unknown argument $1 (see --help)" >&2; exit 2 ;;
     esac
 done
+if [ "$obs" = state ]; then
+    preset="${preset:-cpu,dmc-proprio}" steps="${steps:-6000}" every="${every:-1000}"
+else
+    preset="${preset:-cpu}" steps="${steps:-20000}" every="${every:-2000}"
+fi
+env_args=(--env-arg "obs_type=$obs")
+[[ "$env" == dmc/* ]] || env_args=()
 
 bash docker-less-scripts/setup.sh
-mkdir -p runs
-log="runs/server-$(date +%Y%m%d-%H%M%S).log"
-./target/release/agent-server --addr "127.0.0.1:$port" --preset "$preset" "${server_args[@]}" 2>"$log" &
-server=$!
-stop_server() {
-    if kill -0 "$server" 2>/dev/null; then
-        kill -TERM "$server"
-        wait "$server" || true
-    fi
-}
-trap stop_server EXIT
-
-for _ in $(seq 100); do
-    grep -q "listening on" "$log" && break
-    kill -0 "$server" 2>/dev/null || { cat "$log" >&2; exit 1; }
-    sleep 0.1
-done
-echo "train.sh: server up on 127.0.0.1:$port (log: $log)"
-.venv/bin/python -m reswm_client --server "127.0.0.1:$port" run --env "$env" --steps "$steps"
-stop_server
-echo "train.sh: server stopped ($(tail -n 1 "$log" | sed 's/\x1b\[[0-9;]*m//g'))"
+.venv/bin/python -m reswm_client.experiment --root "$out" --name "$name" --env "$env" "${env_args[@]}" \
+    --agent "$agent" --variants "$variant" --seeds "$seed" --preset "$preset" --steps "$steps" \
+    --eval-every "$every" --eval-episodes 2 --random-episodes 3 --progress "${sets[@]}"
+.venv/bin/python -m reswm_client.plots "$out/$name" --budgets "" > /dev/null
+run=$(dirname "$(find "$out/$name" -path "*seed$seed/summary.json" | head -n 1)")
+echo
+echo "train.sh: done. Run folder $run"
+echo "  curve:       $(ls "$out/$name"/report/curves-*.png | head -n 1)"
+echo "  TensorBoard: .deps/bin/tensorboard --logdir $run/tb   (then http://127.0.0.1:6006)"
+[ -d "$run/openl" ] && echo "  open-loop predictions of the world model: $run/openl/"
+.venv/bin/python - "$run" <<'PY'
+import json, sys
+rows = [json.loads(l) for l in open(f"{sys.argv[1]}/metrics.jsonl")]
+rand = next(r for r in rows if r["type"] == "random")["mean"]
+evals = [r for r in rows if r["type"] == "eval"]
+print(f"  eval return by agent step (random policy {rand:.1f}):")
+for e in evals:
+    print(f"    {e['agent_steps']:>6}  {e['return_mean']:7.1f} ± {e['return_std']:5.1f}   {e['wall_s'] / 60:5.1f} min")
+PY

@@ -31,6 +31,7 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
+from tqdm import tqdm
 
 from reswm_client import predict as openl
 from reswm_client.client import AgentClient
@@ -38,7 +39,7 @@ from reswm_client.driver import Driver, Episode, RandomAgent
 from reswm_client.metrics import control_metrics
 from reswm_client.runner import env_kwargs
 from reswm_client.server import LocalServer
-from reswm_client.vector import VectorDriver, default_mode, make_vector_env
+from reswm_client.vector import VectorDriver, VectorStep, default_mode, make_vector_env
 from reswm_envs import make_env
 
 VARIANTS = ("full", "absolute", "no-odl", "no-reg", "plain")
@@ -125,10 +126,11 @@ def _resume_point(spec: RunSpec, folder: pathlib.Path) -> list[dict] | None:
     return rows[: evals[-1] + 1] if evals and rows[0].get("type") == "random" else None
 
 
-def run_one(spec: RunSpec, folder: pathlib.Path, progress=print) -> dict:
+def run_one(spec: RunSpec, folder: pathlib.Path, progress=print, bar: bool = False) -> dict:
     """Trains and evaluates one agent; writes its folder; returns its summary. A run that
     stopped part-way (preempted, killed) goes on from its last evaluation: its server
-    resumes from the checkpoint and replay in ``ckpt/``, and metrics.jsonl goes on."""
+    resumes from the checkpoint and replay in ``ckpt/``, and metrics.jsonl goes on.
+    ``bar``: a progress bar over the run's agent steps (the progress lines print above it)."""
     kept = _resume_point(spec, folder)
     if kept is None:
         if folder.exists():
@@ -179,6 +181,14 @@ def run_one(spec: RunSpec, folder: pathlib.Path, progress=print) -> dict:
                  "wall_s": round(time.monotonic() - start, 1)})
             waited += wait_for_trainer(client)
 
+        meter = tqdm(total=spec.steps, initial=base, unit="step", dynamic_ncols=True, disable=not bar)
+        if bar:
+            progress = meter.write
+
+            @driver.on_step
+            def count(step) -> None:
+                meter.update(len(step.rewards) if isinstance(step, VectorStep) else 1)
+
         driver.reset(seed=spec.seed + base)
         while True:
             steps = base + driver.steps
@@ -210,12 +220,15 @@ def run_one(spec: RunSpec, folder: pathlib.Path, progress=print) -> dict:
                 evals.append(row)
                 rate = s.gradient_steps / elapsed if elapsed > 0 else 0.0
                 left = elapsed / steps * (spec.steps - steps) if steps else float("nan")
+                meter.set_postfix(eval=f"{row['return_mean']:.1f}", ratio=f"{s.train_ratio:.0f}",
+                                  grads=s.gradient_steps)
                 progress(f"{spec.variant:>8} seed {spec.seed} | step {steps:>7}/{spec.steps} | eval "
                          f"{row['return_mean']:7.1f} ± {row['return_std']:5.1f} | {rate:5.2f} grad/s | "
                          f"{elapsed / 60:5.1f} min, ~{left / 60:5.1f} min left")
             if steps >= spec.steps:
                 break
             driver(steps=min(spec.eval_every, spec.steps - steps))
+        meter.close()
         if spec.envs > 1:
             driver.close()
         else:
@@ -259,6 +272,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--random-episodes", type=int, default=5)
     p.add_argument("--parallel", type=int, default=1, help="runs side by side (each has its own server)")
     p.add_argument("--envs", type=int, default=1, help="training envs per run, stepped together from one process")
+    p.add_argument("--progress", action="store_true", help="a progress bar (runs one after another only)")
     args = p.parse_args(argv)
 
     variants = [v.strip() for v in args.variants.split(",")]
@@ -277,7 +291,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{len(specs)} runs, {len(specs) - len(todo)} already done, {len(todo)} to go", flush=True)
     if args.parallel <= 1:
         for spec in todo:
-            run_one(spec, spec.folder(root, args.name), progress=_print)
+            run_one(spec, spec.folder(root, args.name), progress=_print, bar=args.progress)
         return 0
     # Side by side: each run in a process of its own, at most --parallel at a time.
     with ProcessPoolExecutor(args.parallel, mp_context=mp.get_context("spawn")) as pool:
