@@ -15,7 +15,7 @@ fi
 ip link set lo up
 unset RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER  # (one-machine mode: it refuses more nodes)
 py=.venv/bin/python
-ray() { "$py" -c 'import sys; from ray.scripts.scripts import main; sys.argv[0] = "ray"; sys.exit(main())' "$@"; }
+ray() { .venv/bin/ray "$@"; }
 tmp=$(mktemp -d /tmp/reswm-fleet.XXXXXX)
 server_pid=
 cleanup() {

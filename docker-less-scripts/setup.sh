@@ -48,6 +48,14 @@ assert all(m.__file__.startswith(sys.argv[1]) for m in (reswm_envs, c))" "$root"
     "$deps/bin/python" -m pip --python .venv/bin/python install -q --no-deps --no-build-isolation -e envs -e py-client
 fi
 
+# The CLIs of the pinned Ray and TensorBoard, run by this venv's Python: a `ray start`
+# from here gives its workers this venv, where reswm_client and reswm_envs import.
+for tool in "ray ray.scripts.scripts" "tensorboard tensorboard.main"; do
+    set -- $tool
+    printf '#!/bin/sh\nexec "%s/.venv/bin/python" -m %s "$@"\n' "$root" "$2" > ".venv/bin/$1"
+    chmod +x ".venv/bin/$1"
+done
+
 echo "setup: building agent-server (release)"
 cargo build -p agent-server --release --quiet
 echo "setup: ready"

@@ -50,7 +50,7 @@ run=$(dirname "$(find "$out/$name" -path "*seed$seed/summary.json" | head -n 1)"
 echo
 echo "train.sh: done. Run folder $run"
 echo "  curve:       $(ls "$out/$name"/report/curves-*.png | head -n 1)"
-echo "  TensorBoard: .deps/bin/tensorboard --logdir $run/tb   (then http://127.0.0.1:6006)"
+echo "  TensorBoard: .venv/bin/tensorboard --logdir $run/tb   (then http://127.0.0.1:6006)"
 [ -d "$run/openl" ] && echo "  open-loop predictions of the world model: $run/openl/"
 .venv/bin/python - "$run" <<'PY'
 import json, sys

@@ -47,13 +47,13 @@ def test_a_fleet_steps_what_it_was_asked_and_every_episode_is_stored(ray, server
     assert summary.per_worker == [ENVS * 40, ENVS * 40] and summary.restarts == 0
     with AgentClient(server.address, timeout=30) as c:
         st = c.status()
-    assert st.steps_ingested == summary.steps == 2 * ENVS * 40
-    assert st.open_sessions == 0 and st.act_items == summary.steps
+    assert st.steps_ingested == summary.env_steps == 2 * ENVS * 40
+    assert st.open_sessions == 0 and st.act_items == summary.env_steps
     # Each finished episode, and each one the close cut, is in replay; a cut one lacks its
     # last step, so one cut after its first step is not there at all (README, session lifecycle).
     assert summary.episodes > 0 and len(unfinished) == 2 * ENVS
     assert st.episodes_stored == summary.episodes + sum(t >= 2 for t in unfinished)
-    assert st.replay_steps == summary.steps - sum(t >= 1 for t in unfinished)
+    assert st.replay_steps == summary.env_steps - sum(t >= 1 for t in unfinished)
     # Ray here listens on loopback only, like everything else this machine starts.
     listeners = ray_listeners()
     assert listeners and all(a.startswith(("127.0.0.1:", "[::ffff:127.0.0.1]:", "[::1]:")) for a in listeners), \
@@ -88,7 +88,7 @@ def test_a_killed_worker_comes_back_and_the_counts_add_up(ray, server_factory, m
     # The dead worker's sessions were reclaimed, their episodes kept as truncated; it may
     # have had one step of its envs ingested that it never reported.
     assert st.sessions_reclaimed == ENVS and st.open_sessions == 0
-    assert 0 <= st.steps_ingested - summary.steps <= ENVS
+    assert 0 <= st.steps_ingested - summary.env_steps <= ENVS
     cut = summary.episodes + sum(t >= 2 for t in unfinished)
     assert cut <= st.episodes_stored <= cut + 2 * ENVS
 
@@ -102,7 +102,7 @@ def test_the_multi_machine_rehearsal_spreads_workers_over_nodes(tmp_path):
     result = json.loads(out.read_text())
     fleet_, server = result["fleet"], result["server"]
     assert len(set(fleet_["nodes"])) == 3 and fleet_["per_worker"] == [1000, 1000, 1000]
-    assert server["steps_ingested"] == fleet_["steps"] == 3000
+    assert server["steps_ingested"] == fleet_["env_steps"] == 3000
     assert server["episodes_stored"] == fleet_["episodes"] + sum(t >= 2 for t in fleet_["unfinished"])
     listening = done.stdout.split("== what listens")[1].splitlines()[1:]
     assert any("gcs_server" in line for line in listening) and any("agent-server" in line for line in listening)

@@ -61,25 +61,32 @@ class RandomAgent:
         return None
 
 
-class Driver:
-    def __init__(self, env, agent: Agent):
-        self.env = env
-        self.agent = agent
-        self._on_step: list[Callable[[Step], None]] = []
-        self._on_episode: list[Callable[[Episode], None]] = []
-        self._obs = None  # what the next act sees; None until reset
-        self._ret = 0.0
-        self._t = 0
-        self.steps = 0  # env steps this driver took
-        self.episodes = 0  # episodes it finished
+class Callbacks:
+    """``on_step`` / ``on_episode`` registration, shared by the drivers."""
 
-    def on_step(self, fn: Callable[[Step], None]) -> Callable[[Step], None]:
+    def __init__(self):
+        self._on_step: list[Callable] = []
+        self._on_episode: list[Callable[[Episode], None]] = []
+
+    def on_step(self, fn: Callable) -> Callable:
         self._on_step.append(fn)
         return fn
 
     def on_episode(self, fn: Callable[[Episode], None]) -> Callable[[Episode], None]:
         self._on_episode.append(fn)
         return fn
+
+
+class Driver(Callbacks):
+    def __init__(self, env, agent: Agent):
+        super().__init__()
+        self.env = env
+        self.agent = agent
+        self._obs = None  # what the next act sees; None until reset
+        self._ret = 0.0
+        self._t = 0
+        self.steps = 0  # env steps this driver took
+        self.episodes = 0  # episodes it finished
 
     def reset(self, seed: int | None = None) -> None:
         """Starts a new episode (an unfinished one is abandoned)."""

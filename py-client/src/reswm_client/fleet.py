@@ -27,6 +27,8 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from reswm_client.runner import Summary
+
 
 def init_ray(address: str | None = None, num_cpus: int | None = None):
     """Connects to the Ray at ``address``, or starts one here that listens on 127.0.0.1 only.
@@ -45,24 +47,16 @@ def init_ray(address: str | None = None, num_cpus: int | None = None):
 
 
 @dataclass
-class FleetSummary:
-    steps: int = 0
-    episodes: int = 0
-    returns: list[float] = field(default_factory=list)
-    seconds: float = 0.0
+class FleetSummary(Summary):
     restarts: int = 0
     per_worker: list[int] = field(default_factory=list)  # steps each worker reported
     nodes: list[str] = field(default_factory=list)  # the Ray node each worker last ran on
     # Steps into the episode each env was in when its worker closed (0: it had just reset).
     unfinished: list[int] = field(default_factory=list)
 
-    @property
-    def mean_return(self) -> float:
-        return float(np.mean(self.returns)) if self.returns else float("nan")
-
     def __str__(self) -> str:
-        rate = self.steps / self.seconds if self.seconds else 0.0
-        return (f"{self.steps} agent steps, {self.episodes} episodes in {self.seconds:.1f} s ({rate:.0f} steps/s) "
+        rate = self.env_steps / self.seconds if self.seconds else 0.0
+        return (f"{self.env_steps} agent steps, {self.episodes} episodes in {self.seconds:.1f} s ({rate:.0f} steps/s) "
                 f"from {len(self.per_worker)} workers on {len(set(self.nodes))} nodes, {self.restarts} restarts; "
                 f"return mean {self.mean_return:.1f}")
 
@@ -204,7 +198,7 @@ class Fleet:
         seconds = time.monotonic() - start
         snap = self.snapshot()
         per = [s - b for s, b in zip(snap["steps"], base, strict=True)]
-        return FleetSummary(steps=sum(per), episodes=len(snap["returns"]), returns=snap["returns"], seconds=seconds,
+        return FleetSummary(env_steps=sum(per), episodes=len(snap["returns"]), returns=snap["returns"], seconds=seconds,
                             restarts=_restarts(snap) - _restarts(before), per_worker=per,
                             nodes=snap["nodes"], unfinished=snap["unfinished"])
 

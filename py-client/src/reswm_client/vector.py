@@ -16,7 +16,6 @@ this process (cheap vector observations, where a subprocess's IPC costs more tha
 from __future__ import annotations
 
 import functools
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import grpc
@@ -24,7 +23,7 @@ import gymnasium as gym
 import numpy as np
 
 from reswm_client.client import AgentClient, Session, _restarted
-from reswm_client.driver import Episode
+from reswm_client.driver import Callbacks, Episode
 from reswm_envs import make_env
 
 MODES = ("sync", "async")
@@ -60,8 +59,9 @@ class VectorStep:
     policy_version: int
 
 
-class VectorDriver:
-    """The act → step → observe loop of ``Driver`` over a ``gymnasium.vector.VectorEnv``."""
+class VectorDriver(Callbacks):
+    """The act → step → observe loop of ``Driver`` over a ``gymnasium.vector.VectorEnv``;
+    ``on_step`` callbacks get a ``VectorStep``."""
 
     def __init__(self, envs: gym.vector.VectorEnv, client: AgentClient, eval: bool = False):
         if envs.metadata.get("autoreset_mode") != gym.vector.AutoresetMode.SAME_STEP:
@@ -69,25 +69,16 @@ class VectorDriver:
         self.envs = envs
         self.client = client
         self.n = envs.num_envs
+        super().__init__()
         self.sessions: list[Session] = [
             client.open_session(envs.single_observation_space, envs.single_action_space, eval=eval)
             for _ in range(self.n)
         ]
-        self._on_step: list[Callable[[VectorStep], None]] = []
-        self._on_episode: list[Callable[[Episode], None]] = []
         self._obs = None
         self._ret = np.zeros(self.n)
         self._t = np.zeros(self.n, dtype=np.int64)
         self.steps = 0  # env steps, summed over the envs
         self.episodes = 0
-
-    def on_step(self, fn: Callable[[VectorStep], None]) -> Callable[[VectorStep], None]:
-        self._on_step.append(fn)
-        return fn
-
-    def on_episode(self, fn: Callable[[Episode], None]) -> Callable[[Episode], None]:
-        self._on_episode.append(fn)
-        return fn
 
     def reset(self, seed: int | None = None) -> None:
         """Starts a new episode in every env (env k seeded ``seed + k``). Episodes in
