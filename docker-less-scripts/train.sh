@@ -1,25 +1,27 @@
 #!/usr/bin/env bash
 # The main job: set up if needed, then train the default agent on the default task and
 # show it learning. By default ResWM (variant full) on dm-control cartpole-swingup from
-# proprioceptive state, 6000 agent steps (~15 min on 2 cores): a progress bar, an
-# evaluation line every 1000 steps, and at the end a curve PNG and a TensorBoard folder.
+# proprioceptive state at action repeat 8 (PlaNet's for cartpole), 6000 agent steps
+# (~15 min on 2 cores): a progress bar, an evaluation line every 1000 steps, and at the
+# end a curve PNG and a TensorBoard folder.
 #
-#   docker-less-scripts/train.sh [--pixels] [--env ID] [--steps N] [--eval-every N]
+#   docker-less-scripts/train.sh [--pixels] [--env ID] [--action-repeat K] [--steps N] [--eval-every N]
 #                                [--preset NAME] [--variant V] [--agent A] [--seed S]
 #                                [--name NAME] [--root DIR] [-- config overrides, e.g. train.train_ratio=64]
 #
-# --pixels: 64x64 frames instead (preset cpu, 20000 steps: hours here, see README).
+# --pixels: 64x64 frames instead (preset cpu, action repeat 2, 20000 steps: hours here).
 # Runs go to DIR/NAME/ (default runs/train/); a finished one is kept and skipped, an
 # unfinished one resumes.
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
 
-env="dmc/cartpole-swingup" obs=state steps="" every="" preset="" variant=full agent=dreamer seed=0 name=train out=runs sets=()
+env="dmc/cartpole-swingup" obs=state repeat="" steps="" every="" preset="" variant=full agent=dreamer seed=0 name=train out=runs sets=()
 while [ $# -gt 0 ]; do
     case "$1" in
         --pixels) obs=pixels; shift ;;
         --env) env="$2"; shift 2 ;;
+        --action-repeat) repeat="$2"; shift 2 ;;
         --steps) steps="$2"; shift 2 ;;
         --eval-every) every="$2"; shift 2 ;;
         --preset) preset="$2"; shift 2 ;;
@@ -29,16 +31,16 @@ while [ $# -gt 0 ]; do
         --name) name="$2"; shift 2 ;;
         --root) out="$2"; shift 2 ;;
         --) shift; while [ $# -gt 0 ]; do [ "$1" = --set ] && shift; sets+=(--set "$1"); shift; done ;;
-        -h|--help) sed -n '2,14p' "$0"; exit 0 ;;
+        -h|--help) sed -n '2,15p' "$0"; exit 0 ;;
         *) echo "train.sh: unknown argument $1 (see --help)" >&2; exit 2 ;;
     esac
 done
 if [ "$obs" = state ]; then
-    preset="${preset:-cpu,dmc-proprio}" steps="${steps:-6000}" every="${every:-1000}"
+    preset="${preset:-cpu,dmc-proprio}" steps="${steps:-6000}" every="${every:-1000}" repeat="${repeat:-8}"
 else
-    preset="${preset:-cpu}" steps="${steps:-20000}" every="${every:-2000}"
+    preset="${preset:-cpu}" steps="${steps:-20000}" every="${every:-2000}" repeat="${repeat:-2}"
 fi
-env_args=(--env-arg "obs_type=$obs")
+env_args=(--env-arg "obs_type=$obs" --env-arg "action_repeat=$repeat")
 [[ "$env" == dmc/* ]] || env_args=()
 
 bash docker-less-scripts/setup.sh
