@@ -61,6 +61,7 @@ def test_losses_rates_latency_and_every_episode_reach_tensorboard(server_factory
     got = scalars(logdir)
     assert {"loss/wm/kl", "loss/actor/regularizer", "train/ratio", "train/gradient_steps_per_s",
             "act/latency_ms_p50", "act/latency_ms_p99", "replay/steps", "episode/return"} <= set(got), sorted(got)
+    assert any(t.startswith("time/") for t in got) and not any(t.startswith("loss/time/") for t in got)
     # Every episode, in order, with what the client saw: its return, its length, and the
     # control metrics of the a_t the server chose (one step short: the last action's
     # transition is the final one, as the client records it too).

@@ -2,7 +2,8 @@
 //! crate by a thread of its own every `--log-every-s` (a slow disk holds up neither Act
 //! nor training), and once more when the server stops. The x axis is env steps ingested.
 //!
-//! - `loss/<term>`: every loss term, the mean over the gradient steps since the last write;
+//! - `loss/<term>`: every loss term, the mean over the gradient steps since the last write
+//!   (and `time/<phase>`, the learner's phase timings, likewise);
 //! - `train/ratio` (held), `train/gradient_steps`, `train/gradient_steps_per_s`,
 //!   `train/model_version`, `replay/steps`, `replay/episodes`;
 //! - `act/latency_ms_p50|p90|p99|max` (the server's handling of each Act call),
@@ -35,7 +36,10 @@ impl Board {
             .with_context(|| format!("TensorBoard event file in {}", dir.display()))?;
         stats.board_on.store(true, Ordering::SeqCst);
         let (stop, stopped) = mpsc::channel();
-        let mut w = Writer { writer, stats, last: None, failing: false };
+        let counters =
+            (Stats::get(&stats.gradient_steps), Stats::get(&stats.act_forward_passes), Stats::get(&stats.act_items));
+        let mut w =
+            Writer { writer, stats, last: (Instant::now(), counters.0, counters.1, counters.2), failing: false };
         let thread = std::thread::Builder::new()
             .name("tensorboard".into())
             .spawn(move || loop {
@@ -59,8 +63,8 @@ impl Board {
 struct Writer {
     writer: tboard::EventWriter<std::fs::File>,
     stats: Arc<Stats>,
-    /// When the last write was, and the counters then (for the rates).
-    last: Option<(Instant, u64, u64, u64)>,
+    /// When the last write (or the start) was, and the counters then (for the rates).
+    last: (Instant, u64, u64, u64),
     /// The last write failed (logged once per run of failures).
     failing: bool,
 }
@@ -90,7 +94,9 @@ impl Writer {
         let mut out: Vec<(u64, String, f64)> = vec![];
         let mut put = |at: u64, tag: &str, v: f64| out.push((at, tag.to_string(), v));
         for (term, (sum, n)) in &p.losses {
-            put(step, &format!("loss/{term}"), sum / f64::from((*n).max(1)));
+            // The learners' phase timings (time/*) are not losses.
+            let tag = if term.starts_with("time/") { term.clone() } else { format!("loss/{term}") };
+            put(step, &tag, sum / f64::from((*n).max(1)));
         }
         put(step, "train/ratio", s.train_ratio());
         put(step, "train/gradient_steps", grads as f64);
@@ -98,15 +104,14 @@ impl Writer {
         put(step, "replay/steps", Stats::get(&s.replay_steps) as f64);
         put(step, "replay/episodes", Stats::get(&s.episodes_stored) as f64);
         let now = Instant::now();
-        if let Some((then, g0, c0, i0)) = self.last {
-            let secs = now.duration_since(then).as_secs_f64().max(1e-9);
-            put(step, "train/gradient_steps_per_s", (grads - g0) as f64 / secs);
-            put(step, "act/calls_per_s", p.act_ms.len() as f64 / secs);
-            if calls > c0 {
-                put(step, "act/sessions_per_pass", (items - i0) as f64 / (calls - c0) as f64);
-            }
+        let (then, g0, c0, i0) = self.last;
+        let secs = now.duration_since(then).as_secs_f64().max(1e-9);
+        put(step, "train/gradient_steps_per_s", grads.saturating_sub(g0) as f64 / secs);
+        put(step, "act/calls_per_s", p.act_ms.len() as f64 / secs);
+        if calls > c0 {
+            put(step, "act/sessions_per_pass", items.saturating_sub(i0) as f64 / (calls - c0) as f64);
         }
-        self.last = Some((now, grads, calls, items));
+        self.last = (now, grads, calls, items);
         if !p.act_ms.is_empty() {
             let mut ms = p.act_ms;
             ms.sort_by(f32::total_cmp);
