@@ -95,7 +95,6 @@ impl Server {
     fn start_agent<A: Agent>(options: Options) -> Result<Server> {
         let cfg = &options.cfg;
         let stats = Arc::new(Stats::default());
-        let board = options.logdir.as_deref().map(|d| Board::start(d, options.log_every, stats.clone())).transpose()?;
         let publication = Arc::new(Publication::default());
         if let Some(dir) = &options.checkpoint_dir {
             let removed = checkpoint::clean(dir);
@@ -121,6 +120,8 @@ impl Server {
             resumed.as_ref().map(|r| (r.learner.spec().clone(), r.learner.snapshot(r.counters.model_version)));
         let (replay, log) = replay_store(&options, &stats)?;
         let replay = Arc::new(Mutex::new(replay));
+        // After the resume: its rates start from the counters the run resumed at.
+        let board = options.logdir.as_deref().map(|d| Board::start(d, options.log_every, stats.clone())).transpose()?;
         let (trainer, handle) = Trainer::spawn::<A>(
             cfg.clone(),
             options.checkpoint_dir.clone(),
