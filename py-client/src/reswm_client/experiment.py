@@ -30,6 +30,7 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 
+import grpc
 import numpy as np
 from tqdm import tqdm
 
@@ -195,9 +196,12 @@ def run_one(spec: RunSpec, folder: pathlib.Path, progress=print, bar: bool = Fal
             if not (evals and evals[-1]["agent_steps"] == steps):  # else logged before a stop
                 episodes = evaluate(client, eval_env, spec.eval_episodes, seed=10_000 + steps)
                 if spec.agent == "dreamer":  # the world model's open-loop prediction, as a PNG
-                    seen, taken = openl.record(client, eval_env, openl.STEPS, seed=10_000 + steps)
-                    openl.predict_episode(client, seen, taken, folder / "openl" / f"step{steps:07d}.png",
-                                          title=f"{spec.env} {spec.variant} seed {spec.seed}, step {steps}")
+                    try:
+                        seen, taken = openl.record(client, eval_env, openl.STEPS, seed=10_000 + steps)
+                        openl.predict_episode(client, seen, taken, folder / "openl" / f"step{steps:07d}.png",
+                                              title=f"{spec.env} {spec.variant} seed {spec.seed}, step {steps}")
+                    except (grpc.RpcError, OSError) as err:  # a figure is not worth the run
+                        progress(f"{spec.variant:>8} seed {spec.seed} | no open-loop figure at step {steps}: {err}")
                 s = client.status()
                 elapsed = time.monotonic() - start
                 row = {
