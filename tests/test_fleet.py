@@ -86,11 +86,14 @@ def test_a_killed_worker_comes_back_and_the_counts_add_up(ray, server_factory, m
             time.sleep(0.2)
         st = c.status()
     # The dead worker's sessions were reclaimed, their episodes kept as truncated; it may
-    # have had one step of its envs ingested that it never reported.
+    # have had up to two steps of its envs ingested that it never reported (one report in
+    # flight, the next not sent), which its new life stepped again.
     assert st.sessions_reclaimed == ENVS and st.open_sessions == 0
-    assert 0 <= st.steps_ingested - summary.env_steps <= ENVS
+    assert 0 <= st.steps_ingested - summary.env_steps <= 2 * ENVS
+    # Beyond the reported ones and those the live workers' close cut: the dead worker's
+    # reclaimed ones (at most one per env) and any finished in its unreported steps.
     cut = summary.episodes + sum(t >= 2 for t in unfinished)
-    assert cut <= st.episodes_stored <= cut + 2 * ENVS
+    assert cut <= st.episodes_stored <= cut + ENVS + 2 * ENVS
 
 
 def test_the_multi_machine_rehearsal_spreads_workers_over_nodes(tmp_path):

@@ -112,6 +112,7 @@ def _actors(ray):
             self.client = AgentClient(server, token=token).wait_ready()
             self.driver = VectorDriver(self.envs, self.client)
             self._returns: list[float] = []
+            self._in_flight = None
             self.driver.on_episode(lambda ep: self._returns.append(ep.ret))
             self.driver.on_step(self._report)
             # A restarted worker starts its envs from other seeds than its first life did.
@@ -120,8 +121,12 @@ def _actors(ray):
             self.driver.reset(seed=seed + 10_000 * index + 1_000_000 * (life - 1))
 
         def _report(self, step) -> None:
+            # At most one report in flight: a worker killed mid-run leaves at most two step
+            # batches the server took and the tally never heard of (this one, and the next).
+            if self._in_flight is not None:
+                ray.get(self._in_flight)
             # (the step's own finished episodes come after on_step: they go with the next)
-            self.tally.add.remote(self.index, len(step.rewards), self._returns)
+            self._in_flight = self.tally.add.remote(self.index, len(step.rewards), self._returns)
             self._returns = []
 
         def run(self, target: int) -> int:
