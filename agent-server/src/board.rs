@@ -10,7 +10,7 @@
 //!   `act/calls_per_s`, `act/sessions_per_pass`;
 //! - `episode/return|length|mean_abs_change|smoothness|energy` of every stored training
 //!   episode (a long one's chunks each count), at the step it was stored.
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::atomic::Ordering;
 use std::sync::mpsc;
 use std::sync::Arc;
@@ -25,7 +25,6 @@ use crate::stats::{Pending, Stats};
 pub struct Board {
     stop: mpsc::Sender<()>,
     thread: JoinHandle<()>,
-    pub dir: PathBuf,
 }
 
 impl Board {
@@ -50,7 +49,7 @@ impl Board {
                 }
             })
             .context("spawning the TensorBoard thread")?;
-        Ok(Board { stop, thread, dir: dir.to_path_buf() })
+        Ok(Board { stop, thread })
     }
 
     /// Writes what is pending and stops.

@@ -29,8 +29,13 @@ impl Error {
 
     /// Names the session a bad argument came from.
     pub fn for_session(self, id: u64) -> Self {
+        self.within(&format!("session {id}"))
+    }
+
+    /// Names where in the request a bad argument was (`what: ...`).
+    pub fn within(self, what: &str) -> Self {
         match self {
-            Error::InvalidArgument(m) => Error::InvalidArgument(format!("session {id}: {m}")),
+            Error::InvalidArgument(m) => Error::InvalidArgument(format!("{what}: {m}")),
             other => other,
         }
     }

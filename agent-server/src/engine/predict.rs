@@ -51,7 +51,7 @@ impl<A: Agent> Engine<A> {
         for (t, obs) in req.obs.iter().enumerate() {
             spec.obs
                 .check(obs, self.cfg.act.max_abs_value as f32)
-                .map_err(|e| prefix(e, &format!("observations[{t}]")))?;
+                .map_err(|e| e.within(&format!("observations[{t}]")))?;
         }
         let a = spec.action.dim() as usize;
         for (t, step) in req.taken.iter().enumerate() {
@@ -81,12 +81,5 @@ impl<A: Agent> Engine<A> {
             }
         }
         Ok(PredictOut { shape, uint8, float, errors: p.errors, version: acting.policy.version() })
-    }
-}
-
-fn prefix(e: Error, what: &str) -> Error {
-    match e {
-        Error::InvalidArgument(m) => Error::InvalidArgument(format!("{what}: {m}")),
-        other => other,
     }
 }

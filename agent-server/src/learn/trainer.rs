@@ -316,13 +316,13 @@ fn run<A: Agent>(sh: &Shared, resumed: Option<Run<A::Learner>>, rx: Receiver<Req
         };
         let steps = sh.stats.gradient_steps.fetch_add(1, Ordering::SeqCst) + 1;
         sh.stats.replayed_steps.fetch_add(limiter.per_step, Ordering::SeqCst);
+        sh.stats.note_losses(&terms);
         {
             let mut status = sh.stats.trainer.lock().expect("stats lock");
             status.state = TrainerState::Training;
             status.message = format!("gradient step {steps}");
             status.losses = terms;
         }
-        sh.stats.note_losses(&sh.stats.trainer.lock().expect("stats lock").losses);
         if steps.is_multiple_of(t.publish_every.max(1)) {
             sh.publish(r);
         }

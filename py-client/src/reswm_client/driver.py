@@ -36,6 +36,11 @@ class Step:
     info: dict
     t: int  # steps into the episode, this one included
 
+    @property
+    def n(self) -> int:
+        """Env steps this record covers (a ``VectorStep``'s: one per env)."""
+        return 1
+
 
 @dataclass(frozen=True)
 class Episode:

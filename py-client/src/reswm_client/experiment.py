@@ -40,7 +40,7 @@ from reswm_client.driver import Driver, Episode, RandomAgent
 from reswm_client.metrics import control_metrics
 from reswm_client.runner import env_kwargs
 from reswm_client.server import LocalServer
-from reswm_client.vector import VectorDriver, VectorStep, default_mode, make_vector_env
+from reswm_client.vector import VectorDriver, default_mode, make_vector_env
 from reswm_envs import make_env
 
 VARIANTS = ("full", "absolute", "no-odl", "no-reg", "plain")
@@ -188,7 +188,7 @@ def run_one(spec: RunSpec, folder: pathlib.Path, progress=print, bar: bool = Fal
 
             @driver.on_step
             def count(step) -> None:
-                meter.update(len(step.rewards) if isinstance(step, VectorStep) else 1)
+                meter.update(step.n)
 
         driver.reset(seed=spec.seed + base)
         while True:

@@ -73,10 +73,9 @@ def run(
 
     @driver.on_step
     def count(step: Step | VectorStep) -> None:
-        n = len(step.rewards) if isinstance(step, VectorStep) else 1
-        summary.env_steps += n
+        summary.env_steps += step.n
         summary.policy_version = step.policy_version if isinstance(step, VectorStep) else agent.last.policy_version
-        bar.update(n)
+        bar.update(step.n)
 
     @driver.on_episode
     def report(ep: Episode) -> None:

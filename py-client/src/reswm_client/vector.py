@@ -58,6 +58,11 @@ class VectorStep:
     truncated: np.ndarray
     policy_version: int
 
+    @property
+    def n(self) -> int:
+        """Env steps this record covers: one per env."""
+        return len(self.rewards)
+
 
 class VectorDriver(Callbacks):
     """The act → step → observe loop of ``Driver`` over a ``gymnasium.vector.VectorEnv``;
