@@ -38,6 +38,27 @@ PAPER_100K = {
 }
 PAPER_COLUMNS = ("sac absolute", "sac full", "deepmdp absolute", "deepmdp full", "rad absolute", "rad full")
 
+# The paper's Atari games: (random, human, the paper's ResWM score). An Atari "env step" here is
+# one agent step, 4 frames.
+ATARI = {
+    "atari/assault": (222.4, 742.0, 2408.0),
+    "atari/beam_rider": (363.9, 16926.5, 3928.0),
+    "atari/berzerk": (123.7, 2630.4, 674.0),
+    "atari/carnival": (0.0, 3800.0, 4752.0),
+    "atari/centipede": (2090.9, 12017.0, 5431.0),
+    "atari/chopper_command": (811.0, 7387.8, 3528.0),
+    "atari/name_this_game": (2292.3, 8049.0, 10486.0),
+    "atari/phoenix": (761.4, 7242.6, 5426.0),
+    "atari/space_invaders": (148.0, 1668.7, 927.0),
+    "atari/time_pilot": (3568.0, 5229.2, 4076.0),
+}
+
+
+def human_normalised(env: str, score: float) -> float:
+    """(score − random) / (human − random) with the paper's constants for ``env``."""
+    random, human, _ = ATARI[env.split(" ")[0]]
+    return (score - random) / (human - random)
+
 
 def load_runs(root: pathlib.Path, partial: bool = False) -> dict:
     """{env: {label: [run, ...]}} for every finished run folder below ``root`` (with
@@ -153,10 +174,50 @@ def budget_table(runs: dict, budgets: list[int]) -> list[str]:
     return lines + [""]
 
 
+def atari_table(runs: dict, budgets: list[int]) -> list[str]:
+    """Human-normalised scores of the Atari runs at each budget and at the end, per game and
+    as the mean and median over the games each variant was run on, beside the paper's."""
+    games = [e for e in sorted(runs) if e.split(" ")[0] in ATARI]
+    if not games:
+        return []
+    lines = ["### Atari: human-normalised score, (score − random) / (human − random) with the paper's constants "
+             "(mean over seeds; the raw score in brackets)", "",
+             "| game | agent | seeds | " + " | ".join(f"{b // 1000}K" for b in budgets) + " | final | paper |",
+             "|---|---|---:|" + "---:|" * (len(budgets) + 2)]
+    per_variant = defaultdict(lambda: defaultdict(list))  # variant -> column -> one value per game
+
+    def cell(env: str, scores: list[float], column: str, variant: str) -> str:
+        if not scores:
+            return "–"
+        score = float(np.mean(scores))
+        per_variant[variant][column].append(human_normalised(env, score))
+        return f"{human_normalised(env, score):.2f} ({score:.0f})"
+
+    for e in games:
+        _, _, paper = ATARI[e.split(" ")[0]]
+        for v in _variants(runs[e]):
+            seeds = runs[e][v]
+            cells = [cell(e, [x for x in (at_budget(r, b) for r in seeds) if x is not None], str(b), v)
+                     for b in budgets]
+            final = cell(e, [r["evals"][-1]["return_mean"] for r in seeds], "final", v)
+            steps = min(r["evals"][-1]["env_steps"] for r in seeds)
+            lines.append(f"| {e} | {ORDER.get(v, v)} | {len(seeds)} | " + " | ".join(cells)
+                         + f" | {final} at {steps // 1000}K | {human_normalised(e, paper):.2f} ({paper:.0f}) |")
+    paper_hns = [human_normalised(g, s) for g, (_, _, s) in ATARI.items()]
+    for name, fn in (("mean", np.mean), ("median", np.median)):
+        for v, columns in per_variant.items():
+            cells = [f"{fn(columns[c]):.2f} ({len(columns[c])} games)" if columns[c] else "–"
+                     for c in [str(b) for b in budgets] + ["final"]]
+            lines.append(f"| {name} | {ORDER.get(v, v)} | | " + " | ".join(cells)
+                         + f" | {fn(paper_hns):.2f} (10 games) |")
+    return lines + [""]
+
+
 def table(runs: dict, budgets: list[int] = ()) -> str:
     envs = sorted(runs)
     variants = _variants({v for e in envs for v in runs[e]})
     lines = budget_table(runs, list(budgets)) if budgets else []
+    lines += atari_table(runs, list(budgets))
     lines += ["### Final evaluation return (mean ± std over seeds)", "",
              "| variant | " + " | ".join(envs) + " |", "|---|" + "---:|" * len(envs)]
     for v in variants:
