@@ -46,3 +46,21 @@ def test_atari_runs_are_reported_human_normalised_at_each_budget(tmp_path):
     # Over the games each budget has: both at 50K, assault alone at 100K.
     assert "| 0.35 (2 games) | 0.50 (1 games) | 0.60 (2 games) | 0.96 (10 games) |" in rows[("mean", "V4 full (ResWM)")]
     assert "| 0.46 (10 games) |" in rows[("median", "V4 full (ResWM)")]
+
+
+def test_the_ablation_order_is_ranked_by_final_return_and_checked_against_the_papers(tmp_path):
+    finals = {"full": [500, 520], "no-reg": [300, 310], "no-odl": [295, 320], "absolute": [400, 380]}
+    for variant, values in finals.items():
+        for seed, value in enumerate(values):
+            write_run(tmp_path / "a", "dmc/walker-walk", variant, seed, [(0, 0.0), (1000, value)])
+    for value, variant in enumerate(["absolute", "no-odl", "no-reg", "full"]):
+        write_run(tmp_path / "a", "dmc/finger-spin", variant, 0, [(0, 0.0), (1000, 100.0 * value)])
+    write_run(tmp_path / "a", "dmc/hopper-hop", "full", 0, [(0, 0.0), (1000, 9.0)])  # one variant: no row
+    assert plots.main([str(tmp_path / "a")]) == 0
+    section = (tmp_path / "a" / "report" / "table.md").read_text().split("### Ablation order")[1].split("###")[0]
+    finger, row = [line for line in section.splitlines() if line.startswith("| dmc/")]
+    assert finger.startswith("| dmc/finger-spin | V4 full (ResWM) 300.0 (1) > V3 no-reg 200.0 (1) >")
+    assert finger.endswith("| yes |")
+    # V1 beats V2 and V3 here, so not the paper's order; V3 and V2 are within their spread.
+    assert row == ("| dmc/walker-walk | V4 full (ResWM) 510.0 (2) > V1 absolute 390.0 (2) > V2 no-odl 307.5 (2) "
+                   "≈ V3 no-reg 305.0 (2) | no |")

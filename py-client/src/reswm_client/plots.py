@@ -213,11 +213,41 @@ def atari_table(runs: dict, budgets: list[int]) -> list[str]:
     return lines + [""]
 
 
+# RQ3 ("residual > ODL > regularisation"): dropping the residual (V1) costs the most, the ODL
+# (V2) less, the regularisers (V3) least.
+PAPER_ABLATION_ORDER = ("full", "no-reg", "no-odl", "absolute")
+
+
+def ablation_order(runs: dict) -> list[str]:
+    """Per task with at least two of V1–V4: the variants by final mean return, "≈" between
+    neighbours closer than the larger of their seed spreads (std), and whether the means
+    come out in the paper's order."""
+    lines = []
+    for e in sorted(runs):
+        present = [v for v in PAPER_ABLATION_ORDER if v in runs[e]]
+        if len(present) < 2:
+            continue
+        finals = {v: np.array([r["evals"][-1]["return_mean"] for r in runs[e][v]]) for v in present}
+        ranked = sorted(present, key=lambda v: -finals[v].mean())
+        name = {v: f"{ORDER[v]} {finals[v].mean():.1f} ({len(finals[v])})" for v in present}
+        text = name[ranked[0]]
+        for hi, lo in zip(ranked, ranked[1:], strict=False):
+            close = finals[hi].mean() - finals[lo].mean() < max(finals[hi].std(), finals[lo].std())
+            text += f" {'≈' if close else '>'} {name[lo]}"
+        lines.append(f"| {e} | {text} | {'yes' if ranked == present else 'no'} |")
+    if not lines:
+        return []
+    return ["### Ablation order (final evaluation return, mean over seeds (how many); ≈: closer than the seeds' "
+            "spread)", "", "The paper's RQ3 order: " + " > ".join(ORDER[v] for v in PAPER_ABLATION_ORDER) + ".", "",
+            "| task | order | the paper's? |", "|---|---|---|", *lines, ""]
+
+
 def table(runs: dict, budgets: list[int] = ()) -> str:
     envs = sorted(runs)
     variants = _variants({v for e in envs for v in runs[e]})
     lines = budget_table(runs, list(budgets)) if budgets else []
     lines += atari_table(runs, list(budgets))
+    lines += ablation_order(runs)
     lines += ["### Final evaluation return (mean ± std over seeds)", "",
              "| variant | " + " | ".join(envs) + " |", "|---|" + "---:|" * len(envs)]
     for v in variants:
