@@ -39,16 +39,23 @@ impl Convs {
         self.maps(x).flatten(1, -1)
     }
 
-    /// The last layer's feature maps, [B, filters, s, s] float32.
+    /// The last layer's feature maps, [B, filters, s, s] float32. Input and weights go in
+    /// channels-last: NCHW frame stacks cost oneDNN a reorder on every pass (README, Speed).
     fn maps(&self, x: &Tensor) -> Tensor {
-        let mut x = x.to_kind(self.dtype);
+        let mut x = channels_last(&x.to_kind(self.dtype));
         for (i, c) in self.layers.iter().enumerate() {
             let stride = if i == 0 { 2 } else { 1 };
-            let (w, b) = (c.ws.to_kind(self.dtype), c.bs.as_ref().map(|b| b.to_kind(self.dtype)));
+            let (w, b) = (channels_last(&c.ws.to_kind(self.dtype)), c.bs.as_ref().map(|b| b.to_kind(self.dtype)));
             x = x.conv2d(&w, b.as_ref(), [stride; 2], [0; 2], [1; 2], 1).relu();
         }
         x.to_kind(Kind::Float)
     }
+}
+
+/// `x` [N, C, H, W] with channels-last strides: the same values, laid out as oneDNN's
+/// convolutions want them. A copy unless it has them.
+fn channels_last(x: &Tensor) -> Tensor {
+    x.permute([0, 2, 3, 1]).contiguous().permute([0, 3, 1, 2])
 }
 
 /// Side of the conv stack's output for an input of side `side`.
