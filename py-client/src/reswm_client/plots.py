@@ -86,8 +86,10 @@ def load_runs(root: pathlib.Path, partial: bool = False) -> dict:
         env = spec["env"] + "".join(f" {k}={v}" for k, v in sorted(spec.get("env_args", {}).items()))
         agent = spec.get("agent", "dreamer")
         label = spec["variant"] if agent == "dreamer" else f"{agent} {spec['variant']}"
+        repeat = evals[-1]["env_steps"] / evals[-1]["agent_steps"] if evals[-1]["agent_steps"] else 1
+        train = [(r["agent_steps"] * repeat, r["return"]) for r in rows if r["type"] == "train"]
         runs[env][label].append({"summary": summary, "spec": spec, "evals": evals, "random": random,
-                                 "resumes": resumes})
+                                 "resumes": resumes, "train": train})
     return runs
 
 
@@ -101,6 +103,14 @@ def at_budget(run: dict, budget: int) -> float | None:
     evals = [e for e in run["evals"] if e["env_steps"] <= budget]
     reached = run["evals"][-1]["env_steps"] >= budget
     return evals[-1]["return_mean"] if evals and reached else None
+
+
+def train_at_budget(run: dict, budget: int, last: int = 10) -> float | None:
+    """The mean return of the last ``last`` training episodes (the sampled policy, as it
+    acts while it trains) ended at or before ``budget`` env steps, if the run got there."""
+    returns = [ret for steps, ret in run["train"] if steps <= budget][-last:]
+    reached = run["evals"][-1]["env_steps"] >= budget
+    return float(np.mean(returns)) if returns and reached else None
 
 
 def _stat(values, digits: int = 1) -> str:
@@ -176,39 +186,44 @@ def budget_table(runs: dict, budgets: list[int]) -> list[str]:
 
 def atari_table(runs: dict, budgets: list[int]) -> list[str]:
     """Human-normalised scores of the Atari runs at each budget and at the end, per game and
-    as the mean and median over the games each variant was run on, beside the paper's."""
+    as the mean and median over the games each variant was run on, beside the paper's; for
+    the evaluation episodes (deterministic) and for the training episodes (sampled)."""
     games = [e for e in sorted(runs) if e.split(" ")[0] in ATARI]
     if not games:
         return []
     lines = ["### Atari: human-normalised score, (score − random) / (human − random) with the paper's constants "
              "(mean over seeds; the raw score in brackets)", "",
-             "| game | agent | seeds | " + " | ".join(f"{b // 1000}K" for b in budgets) + " | final | paper |",
-             "|---|---|---:|" + "---:|" * (len(budgets) + 2)]
-    per_variant = defaultdict(lambda: defaultdict(list))  # variant -> column -> one value per game
+             "eval: the deterministic evaluation episodes; train: the last 10 training episodes before each "
+             "point (the sampled policy).", "",
+             "| game | agent | policy | seeds | " + " | ".join(f"{b // 1000}K" for b in budgets)
+             + " | final | paper |", "|---|---|---|---:|" + "---:|" * (len(budgets) + 2)]
+    per_row = defaultdict(lambda: defaultdict(list))  # (variant, policy) -> column -> one value per game
+    policies = {"eval": lambda r, b: at_budget(r, b), "train": lambda r, b: train_at_budget(r, b)}
 
-    def cell(env: str, scores: list[float], column: str, variant: str) -> str:
+    def cell(env: str, scores: list, column: str, row: tuple) -> str:
+        scores = [x for x in scores if x is not None]
         if not scores:
             return "–"
         score = float(np.mean(scores))
-        per_variant[variant][column].append(human_normalised(env, score))
+        per_row[row][column].append(human_normalised(env, score))
         return f"{human_normalised(env, score):.2f} ({score:.0f})"
 
     for e in games:
         _, _, paper = ATARI[e.split(" ")[0]]
         for v in _variants(runs[e]):
             seeds = runs[e][v]
-            cells = [cell(e, [x for x in (at_budget(r, b) for r in seeds) if x is not None], str(b), v)
-                     for b in budgets]
-            final = cell(e, [r["evals"][-1]["return_mean"] for r in seeds], "final", v)
             steps = min(r["evals"][-1]["env_steps"] for r in seeds)
-            lines.append(f"| {e} | {ORDER.get(v, v)} | {len(seeds)} | " + " | ".join(cells)
-                         + f" | {final} at {steps // 1000}K | {human_normalised(e, paper):.2f} ({paper:.0f}) |")
+            for policy, score in policies.items():
+                cells = [cell(e, [score(r, b) for r in seeds], str(b), (v, policy)) for b in budgets]
+                final = cell(e, [score(r, r["evals"][-1]["env_steps"]) for r in seeds], "final", (v, policy))
+                lines.append(f"| {e} | {ORDER.get(v, v)} | {policy} | {len(seeds)} | " + " | ".join(cells)
+                             + f" | {final} at {steps // 1000}K | {human_normalised(e, paper):.2f} ({paper:.0f}) |")
     paper_hns = [human_normalised(g, s) for g, (_, _, s) in ATARI.items()]
     for name, fn in (("mean", np.mean), ("median", np.median)):
-        for v, columns in per_variant.items():
+        for (v, policy), columns in per_row.items():
             cells = [f"{fn(columns[c]):.2f} ({len(columns[c])} games)" if columns[c] else "–"
                      for c in [str(b) for b in budgets] + ["final"]]
-            lines.append(f"| {name} | {ORDER.get(v, v)} | | " + " | ".join(cells)
+            lines.append(f"| {name} | {ORDER.get(v, v)} | {policy} | | " + " | ".join(cells)
                          + f" | {fn(paper_hns):.2f} (10 games) |")
     return lines + [""]
 
