@@ -70,9 +70,10 @@ def test_only_no_odl_drops_the_odls_second_encoder(server_factory):
 
 
 def test_discrete_eval_follows_the_residual_logits_rule(server_factory):
-    """Deterministic discrete acting: a_t = argmax(κ·onehot(a_{t-1}) + δℓ_t)."""
+    """Deterministic discrete acting, where asked for (eval sessions draw by default):
+    a_t = argmax(κ·onehot(a_{t-1}) + δℓ_t)."""
     env = reswm_envs.make("atari/pong")
-    server = server_factory(args=["--set", "model.discrete_kappa=3.0"])
+    server = server_factory(args=["--set", "model.discrete_kappa=3.0", "--set", "model.discrete_eval_sample=false"])
     with AgentClient(server.address) as c:
         kappa = tomllib.loads(c.status().config_toml)["model"]["discrete_kappa"]
         agent = c.open_session(env.observation_space, env.action_space, eval=True)

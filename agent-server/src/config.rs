@@ -234,6 +234,11 @@ pub struct ModelConfig {
     pub min_std: f64,
     pub shared_odl_encoder: bool,
     pub discrete_kappa: f64,
+    /// Eval sessions draw discrete actions as training does (off: the argmax, which keeps
+    /// `a_{t−1}` wherever no residual logit beats the others by κ). Absent from configs
+    /// written before it existed: on.
+    #[serde(default = "defaults::yes")]
+    pub discrete_eval_sample: bool,
     pub actor_min_std: f64,
     pub actor_max_std: f64,
     /// What the convolutions compute in; the weights are float32 either way.
@@ -397,6 +402,9 @@ mod defaults {
     }
     pub fn stall_s() -> u64 {
         300
+    }
+    pub fn yes() -> bool {
+        true
     }
 }
 

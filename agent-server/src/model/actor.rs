@@ -23,6 +23,8 @@ pub struct Actor {
     min_std: f64,
     max_std: f64,
     pub kappa: f64,
+    /// Deterministic rows draw discrete actions all the same (`model.discrete_eval_sample`).
+    eval_sample_discrete: bool,
 }
 
 /// The policy's distribution at one step, for a batch.
@@ -72,6 +74,7 @@ impl Actor {
             min_std: cfg.actor_min_std,
             max_std: cfg.actor_max_std,
             kappa: cfg.discrete_kappa,
+            eval_sample_discrete: cfg.discrete_eval_sample,
         }
     }
 
@@ -93,7 +96,9 @@ impl Actor {
 
     /// Draws from `dist` (reparametrised for continuous actions, so gradients flow
     /// through the sample) and composes `a_t`. Rows where `deterministic` is true take
-    /// the mode instead.
+    /// the mode instead: the Gaussian's mean; for discrete actions only with
+    /// `model.discrete_eval_sample = false`, since the argmax of `κ·onehot(a_{t−1}) + δℓ_t`
+    /// holds `a_{t−1}` until one residual logit beats the others by κ (README).
     pub fn choose(&self, dist: &PolicyDist, prev_action: &Tensor, deterministic: &Tensor) -> Choice {
         let det = deterministic.view([-1, 1]);
         let (action, residual) = match dist {
@@ -111,7 +116,8 @@ impl Actor {
             PolicyDist::Categorical { residual, logits } => {
                 let n = logits.size()[1];
                 let drawn = logits.detach().softmax(-1, Kind::Float).multinomial(1, true);
-                let index = logits.argmax(-1, true).where_self(&det, &drawn);
+                let index =
+                    if self.eval_sample_discrete { drawn } else { logits.argmax(-1, true).where_self(&det, &drawn) };
                 let action = index.squeeze_dim(-1).one_hot(n).to_kind(Kind::Float);
                 let reported = if self.residual { residual.shallow_clone() } else { &action - prev_action };
                 (action, reported)

@@ -372,6 +372,41 @@ mod tests {
         assert_eq!(out.residual.size(), vec![3, 6]);
     }
 
+    /// Eval rows draw discrete actions from the composed logits (as training rows do); with
+    /// `discrete_eval_sample = false` they take the argmax.
+    #[test]
+    fn discrete_eval_rows_sample_unless_told_to_take_the_argmax() {
+        let _rng = crate::torch_rng_lock();
+        let spec = EnvSpec { obs: ObsSpec::Vector { dim: 5 }, action: ActionSpace::Discrete { n: 4 } };
+        for sample in [true, false] {
+            let mut cfg = Config::preset("tiny").unwrap().model;
+            cfg.discrete_eval_sample = sample;
+            let (_vs, m) = build(&cfg, &spec, Device::Cpu);
+            let mut x = inputs(&m, 1);
+            x.obs = x.obs.repeat([2000, 1]); // one state, many draws
+            x.state = m.rssm.initial(2000, Device::Cpu);
+            x.input_action = x.input_action.repeat([2000, 1]);
+            x.prev_action = Tensor::full([2000], 2, (Kind::Int64, Device::Cpu)).one_hot(4).to_kind(Kind::Float);
+            let out = act(&m, &x, true);
+            let actor::PolicyDist::Categorical { logits, .. } = m.actor.dist(&out.state.feat(), &x.prev_action) else {
+                panic!("discrete")
+            };
+            let p: Vec<f64> = Vec::try_from(logits.get(0).softmax(-1, Kind::Double)).unwrap();
+            let freq: Vec<f64> = Vec::try_from(out.action.mean_dim(0, false, Kind::Double)).unwrap();
+            let best = (0..4).max_by(|&i, &j| p[i].total_cmp(&p[j])).unwrap();
+            if sample {
+                // Each action as often as softmax(κ·onehot(a_{t−1}) + δℓ) says (4 sigma).
+                for i in 0..4 {
+                    let sigma = (p[i] * (1.0 - p[i]) / 2000.0).sqrt();
+                    assert!((freq[i] - p[i]).abs() < 4.0 * sigma + 1e-9, "{i}: {freq:?} vs {p:?}");
+                }
+                assert!(p[best] < 0.9, "the test needs a policy that is not near-deterministic: {p:?}");
+            } else {
+                assert_eq!(freq[best], 1.0, "{freq:?} vs {p:?}");
+            }
+        }
+    }
+
     #[test]
     fn snapshot_round_trips_weights() {
         let _rng = crate::torch_rng_lock();
