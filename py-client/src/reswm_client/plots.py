@@ -187,18 +187,18 @@ def budget_table(runs: dict, budgets: list[int]) -> list[str]:
 def atari_table(runs: dict, budgets: list[int]) -> list[str]:
     """Human-normalised scores of the Atari runs at each budget and at the end, per game and
     as the mean and median over the games each variant was run on, beside the paper's; for
-    the evaluation episodes (deterministic) and for the training episodes (sampled)."""
+    the evaluation episodes and for the training episodes."""
     games = [e for e in sorted(runs) if e.split(" ")[0] in ATARI]
     if not games:
         return []
     lines = ["### Atari: human-normalised score, (score − random) / (human − random) with the paper's constants "
              "(mean over seeds; the raw score in brackets)", "",
-             "eval: the deterministic evaluation episodes; train: the last 10 training episodes before each "
-             "point (the sampled policy).", "",
+             "eval: the evaluation episodes (see the run's config for model.discrete_eval_sample); train: the "
+             "last 10 training episodes before each point.", "",
              "| game | agent | policy | seeds | " + " | ".join(f"{b // 1000}K" for b in budgets)
              + " | final | paper |", "|---|---|---|---:|" + "---:|" * (len(budgets) + 2)]
     per_row = defaultdict(lambda: defaultdict(list))  # (variant, policy) -> column -> one value per game
-    policies = {"eval": lambda r, b: at_budget(r, b), "train": lambda r, b: train_at_budget(r, b)}
+    policies = {"eval": at_budget, "train": train_at_budget}
 
     def cell(env: str, scores: list, column: str, row: tuple) -> str:
         scores = [x for x in scores if x is not None]
