@@ -1,0 +1,40 @@
+#!/usr/bin/env bash
+# Runs live in runs/ (ignored by git, with checkpoints and replay), which a fresh machine
+# does not have. This keeps what a report needs and what a later session's sweep needs to
+# skip finished runs:
+#
+#   docker-less-scripts/keep-results.sh NAME            runs/NAME -> docker-less-scripts/results/NAME
+#   docker-less-scripts/keep-results.sh --restore NAME  the finished runs kept -> runs/NAME
+#
+# Kept per run folder: run.json, config.toml, metrics.jsonl, summary.json (a finished
+# run's). Restored: only finished runs, and only where runs/NAME lacks the folder: an
+# unfinished run has no checkpoint in the results, so the sweep must run it from zero.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+restore=0
+if [[ "${1:-}" == "--restore" ]]; then
+    restore=1
+    shift
+fi
+name="${1:?usage: keep-results.sh [--restore] NAME}"
+src="runs/$name" dst="docker-less-scripts/results/$name"
+if (( restore )); then
+    src="docker-less-scripts/results/$name" dst="runs/$name"
+fi
+[[ -d "$src" ]] || { echo "keep-results: no $src" >&2; exit 1; }
+
+n=0
+while IFS= read -r -d '' spec; do
+    run="$(dirname "$spec")"
+    rel="${run#"$src"/}"
+    if (( restore )); then
+        [[ -f "$run/summary.json" && ! -e "$dst/$rel" ]] || continue
+    fi
+    mkdir -p "$dst/$rel"
+    for f in run.json config.toml metrics.jsonl summary.json; do
+        [[ -f "$run/$f" ]] && cp "$run/$f" "$dst/$rel/$f"
+    done
+    n=$((n + 1))
+done < <(find "$src" -name run.json -print0 | sort -z)
+echo "keep-results: $n run folder(s) $src -> $dst"
