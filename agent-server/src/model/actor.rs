@@ -23,7 +23,7 @@ pub struct Actor {
     min_std: f64,
     max_std: f64,
     pub kappa: f64,
-    /// Deterministic rows draw discrete actions all the same (`model.discrete_eval_sample`).
+    /// Deterministic (eval) rows draw discrete actions too (`model.discrete_eval_sample`).
     eval_sample_discrete: bool,
 }
 
