@@ -101,16 +101,18 @@ def _variants(variants) -> list[str]:
 def at_budget(run: dict, budget: int) -> float | None:
     """The eval return at ``budget`` env steps (the last eval at or before it), if the run got there."""
     evals = [e for e in run["evals"] if e["env_steps"] <= budget]
-    reached = run["evals"][-1]["env_steps"] >= budget
-    return evals[-1]["return_mean"] if evals and reached else None
+    return evals[-1]["return_mean"] if evals and _reached(run, budget) else None
 
 
 def train_at_budget(run: dict, budget: int, last: int = 10) -> float | None:
     """The mean return of the last ``last`` training episodes (the sampled policy, as it
     acts while it trains) ended at or before ``budget`` env steps, if the run got there."""
     returns = [ret for steps, ret in run["train"] if steps <= budget][-last:]
-    reached = run["evals"][-1]["env_steps"] >= budget
-    return float(np.mean(returns)) if returns and reached else None
+    return float(np.mean(returns)) if returns and _reached(run, budget) else None
+
+
+def _reached(run: dict, budget: int) -> bool:
+    return run["evals"][-1]["env_steps"] >= budget
 
 
 def _stat(values, digits: int = 1) -> str:
