@@ -2,6 +2,9 @@
 import os
 import pathlib
 import shutil
+import signal
+import subprocess
+import sys
 import time
 
 import grpc
@@ -247,3 +250,72 @@ def test_what_a_kill_9_costs_is_the_steps_since_the_last_flush(server_factory, t
         assert 470 - 2 * 10 <= s.steps_ingested <= 470
         assert s.gradient_steps == counters["gradient_steps"] and s.trainer_state != pb.FAILED
         assert s.replay_log_error == ""
+
+
+def test_a_second_server_on_a_run_folder_is_refused_while_the_first_runs(server_factory, tmp_path):
+    ckpt = tmp_path / "ckpt"
+    first = server_factory(args=["--checkpoint-dir", str(ckpt)])
+    with pytest.raises(RuntimeError, match=f"in use by another agent-server \\(pid {first.proc.pid}\\)"):
+        server_factory(args=["--checkpoint-dir", str(ckpt)])
+    # A replay folder of its own does not make the checkpoint folder free, nor the reverse.
+    with pytest.raises(RuntimeError, match="in use by another agent-server"):
+        server_factory(args=["--replay-dir", str(ckpt / "replay")])
+    with AgentClient(first.address) as c:
+        train_a_little(c)  # the refused starts removed nothing the first one writes
+    assert first.stop() == 0
+    second = server_factory(args=["--checkpoint-dir", str(ckpt), *FROZEN])
+    with AgentClient(second.address) as c:
+        assert c.status().steps_ingested == 200
+
+
+ORPHANING_PARENT = """
+import sys, time
+sys.path.insert(0, {tests!r})
+import reswm_envs
+from helpers import run_episode, wait_for_gradient_steps
+from reswm_client import AgentClient, LocalServer
+
+server = LocalServer(preset="tiny", args=("--checkpoint-dir", {ckpt!r}, "--set", "train.checkpoint_every=0"))
+server.start()
+with AgentClient(server.address) as c:
+    env = reswm_envs.make("dmc/cartpole-swingup", obs_type="state")
+    run_episode(c.open_session(env.observation_space, env.action_space), env, seed=0, max_steps=100)
+    wait_for_gradient_steps(c, 5, timeout=30)
+print(server.proc.pid, flush=True)
+time.sleep(300)
+"""
+
+
+def _running(pid):
+    """False once ``pid`` has exited (gone, or a zombie that init has not reaped yet)."""
+    try:
+        return pathlib.Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+def test_a_server_shuts_down_when_the_process_that_started_it_is_killed(server_factory, tmp_path):
+    """A SIGKILLed runner leaves its server without a parent: it shuts down as at SIGTERM
+    (its final checkpoint is the only one, with checkpoint_every 0) and frees the folder."""
+    ckpt = tmp_path / "ckpt"
+    script = ORPHANING_PARENT.format(tests=str(pathlib.Path(__file__).parent), ckpt=str(ckpt))
+    parent = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    server_pid = None
+    try:
+        server_pid = int(parent.stdout.readline())
+        assert not (ckpt / "latest").exists()
+        parent.kill()
+        parent.wait()
+        deadline = time.monotonic() + 30
+        while _running(server_pid) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not _running(server_pid), "the orphaned server is still running"
+    finally:
+        parent.kill()
+        if server_pid and _running(server_pid):
+            os.kill(server_pid, signal.SIGKILL)
+    final_steps = int((ckpt / "latest").read_text().strip().removeprefix("ckpt-"))
+    assert final_steps >= 5
+    again = server_factory(args=["--checkpoint-dir", str(ckpt), *FROZEN])
+    with AgentClient(again.address) as c:
+        assert c.status().gradient_steps == final_steps

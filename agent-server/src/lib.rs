@@ -8,6 +8,7 @@ pub mod config;
 pub mod control;
 pub mod engine;
 pub mod error;
+pub mod folder_lock;
 pub mod learn;
 pub mod model;
 pub mod publish;

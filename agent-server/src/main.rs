@@ -1,4 +1,5 @@
 //! `agent-server`: serves one ResWM agent over gRPC.
+use std::io::Write;
 use std::net::SocketAddr;
 use std::path::PathBuf;
 
@@ -88,6 +89,12 @@ struct Args {
     #[arg(long, default_value_t = 10.0)]
     log_every_s: f64,
 
+    /// Shut down (as at SIGTERM, final checkpoint included) once the process that started
+    /// this one exits, however it exits: for supervisors such as the Python runner, whose
+    /// SIGKILL would otherwise leave this server running on without clients.
+    #[arg(long)]
+    exit_with_parent: bool,
+
     /// Print the resolved config as TOML and exit.
     #[arg(long)]
     print_config: bool,
@@ -97,7 +104,8 @@ fn main() {
     agent_server::keep_freed_memory();
     // Errors as one readable line (with their causes), not a backtrace.
     if let Err(err) = run() {
-        eprintln!("agent-server: error: {err:#}");
+        // Not eprintln!, which panics where stderr is a pipe nobody reads any more.
+        let _ = writeln!(std::io::stderr(), "agent-server: error: {err:#}");
         std::process::exit(1);
     }
 }
@@ -107,6 +115,10 @@ fn run() -> Result<()> {
         .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
         .with_writer(std::io::stderr)
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+        // Where the reader of stderr is gone (a killed supervisor's pipe), a failed write
+        // would otherwise be reported by eprintln!, whose panic takes down the thread that
+        // logged: the trainer, or the shutdown that writes the final checkpoint.
+        .log_internal_errors(false)
         .init();
     let args = Args::parse();
     let mut sets = args.sets.clone();
@@ -160,22 +172,39 @@ fn run() -> Result<()> {
         // Handlers first: a supervisor may send SIGTERM as soon as it reads "listening on",
         // and a signal that arrives before tokio listens for it would be lost (or kill the
         // process without its final checkpoint).
-        let shutdown = shutdown_signal()?;
+        let shutdown = shutdown_signal(args.exit_with_parent)?;
         let listener =
             tokio::net::TcpListener::bind(args.addr).await.with_context(|| format!("binding {}", args.addr))?;
         server::run(listener, options, shutdown).await
     })
 }
 
-/// Resolves at SIGTERM or SIGINT; both are registered before this returns.
-fn shutdown_signal() -> Result<impl std::future::Future<Output = ()>> {
+/// Resolves at SIGTERM or SIGINT (both registered before this returns), and with
+/// `exit_with_parent` when the parent process is gone.
+fn shutdown_signal(exit_with_parent: bool) -> Result<impl std::future::Future<Output = ()>> {
     use tokio::signal::unix::{signal, SignalKind};
     let mut term = signal(SignalKind::terminate()).context("SIGTERM handler")?;
     let mut int = signal(SignalKind::interrupt()).context("SIGINT handler")?;
+    let parent = std::os::unix::process::parent_id();
+    if exit_with_parent && parent == 1 {
+        tracing::warn!("--exit-with-parent: the parent is init already, so there is no exit to wait for");
+    }
     Ok(async move {
+        let orphaned = async {
+            if !exit_with_parent {
+                return std::future::pending().await;
+            }
+            // Polled, not PR_SET_PDEATHSIG: that fires when the parent's *thread* exits,
+            // and a Python runner may start servers from threads that end before it does.
+            let mut tick = tokio::time::interval(std::time::Duration::from_millis(500));
+            while std::os::unix::process::parent_id() == parent {
+                tick.tick().await;
+            }
+        };
         tokio::select! {
             _ = term.recv() => tracing::info!("SIGTERM"),
             _ = int.recv() => tracing::info!("SIGINT"),
+            _ = orphaned => tracing::warn!("the process that started this server (pid {parent}) is gone: shutting down"),
         }
     })
 }

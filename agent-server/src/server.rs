@@ -23,6 +23,7 @@ use crate::checkpoint;
 use crate::config::AgentKind;
 use crate::config::Config;
 use crate::engine::{Engine, Store};
+use crate::folder_lock::{self, FolderLock};
 use crate::learn::limiter::Limiter;
 use crate::learn::replay::log::ReplayLog;
 use crate::learn::replay::writer::LogWriter;
@@ -52,6 +53,11 @@ pub struct Options {
 }
 
 impl Options {
+    /// The replay log's folder: `--replay-dir`, else the checkpoint folder's `replay/`.
+    pub fn replay_folder(&self) -> Option<PathBuf> {
+        self.replay_dir.clone().or_else(|| self.checkpoint_dir.as_ref().map(|d| d.join("replay")))
+    }
+
     pub fn new(cfg: Config) -> Self {
         Options {
             cfg,
@@ -80,6 +86,8 @@ pub struct Server {
     trainer: Trainer,
     acting: JoinHandle<()>,
     board: Option<Board>,
+    /// The checkpoint and replay folders, this server's alone until it has joined its threads.
+    locks: Vec<FolderLock>,
 }
 
 impl Server {
@@ -96,6 +104,8 @@ impl Server {
         let cfg = &options.cfg;
         let stats = Arc::new(Stats::default());
         let publication = Arc::new(Publication::default());
+        let folders: Vec<PathBuf> = options.checkpoint_dir.iter().cloned().chain(options.replay_folder()).collect();
+        let locks = folder_lock::acquire_all(folders.iter().map(|d| d.as_path()))?;
         if let Some(dir) = &options.checkpoint_dir {
             let removed = checkpoint::clean(dir);
             if removed > 0 {
@@ -136,14 +146,14 @@ impl Server {
         let name = cfg.agent.name();
         let service =
             AgentService::new(engine, handle, stats.clone(), cfg.clone(), name, limiter, options.token.is_some());
-        Ok(Server { service, options, stats, replay, trainer, acting, board })
+        Ok(Server { service, options, stats, replay, trainer, acting, board, locks })
     }
 
     /// Serves until `shutdown`, then stops accepting calls, lets the trainer finish its
     /// step and write its final checkpoint, and joins both threads. Logs
     /// `listening on ADDR` (tests and scripts wait for that line) once ready.
     pub async fn serve(self, listener: TcpListener, shutdown: impl Future<Output = ()>) -> Result<()> {
-        let Server { service, options, stats, trainer, acting, board, .. } = self;
+        let Server { service, options, stats, trainer, acting, board, locks, .. } = self;
         let (health, health_service) = tonic_health::server::health_reporter();
         let stall = Duration::from_secs(options.cfg.train.stall_s);
         let reporting = tokio::spawn(report_health(health, stats, stall));
@@ -179,6 +189,7 @@ impl Server {
         if let Some(board) = board {
             board.stop();
         }
+        drop(locks);
         served.context("serving")?;
         if acting.is_err() {
             anyhow::bail!("the acting thread panicked");
@@ -193,8 +204,7 @@ impl Server {
 fn replay_store(options: &Options, stats: &Arc<Stats>) -> Result<(Replay, Option<Arc<LogWriter>>)> {
     let capacity = options.cfg.replay.capacity_steps;
     let mut replay = Replay::new(capacity);
-    let dir = options.replay_dir.clone().or_else(|| options.checkpoint_dir.as_ref().map(|d| d.join("replay")));
-    let Some(dir) = dir else { return Ok((replay, None)) };
+    let Some(dir) = options.replay_folder() else { return Ok((replay, None)) };
     let (log, loaded) = ReplayLog::open(&dir, capacity, options.cfg.replay.zstd_level)?;
     for why in &loaded.dropped {
         tracing::warn!("replay log: {why}");

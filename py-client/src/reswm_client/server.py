@@ -20,8 +20,10 @@ def default_binary() -> pathlib.Path:
 
 
 class LocalServer:
-    """An agent-server on a free loopback port (or ``addr``), stopped with SIGTERM.
-    ``launcher`` goes before the command, for one that execs it (``nsenter``, ``taskset``).
+    """An agent-server on a free loopback port (or ``addr``), stopped with SIGTERM, and
+    gone with this process however it ends (``--exit-with-parent``: a SIGKILLed runner
+    leaves no server behind to hold its run folder). ``launcher`` goes before the
+    command, for one that execs it (``nsenter``, ``taskset``).
 
         with LocalServer(preset="tiny") as server:
             client = AgentClient(server.address)
@@ -32,7 +34,7 @@ class LocalServer:
         self.binary = pathlib.Path(binary) if binary else default_binary()
         if not self.binary.exists():
             raise FileNotFoundError(f"{self.binary} does not exist: run docker-less-scripts/setup.sh")
-        self.cmd = [*launcher, str(self.binary), "--addr", addr, "--preset", preset, *args]
+        self.cmd = [*launcher, str(self.binary), "--addr", addr, "--preset", preset, "--exit-with-parent", *args]
         self.log_path = log_path
         self.log: list[str] = []
         self.address: str | None = None

@@ -1,0 +1,110 @@
+//! One server per folder: a server holds an exclusive lock on its checkpoint and replay
+//! folders while it runs. Two servers on one run folder (an orphan of a killed sweep and
+//! the sweep's resume) would interleave checkpoints and replay segments, and one's start
+//! removes the temporary folder the other is saving into.
+//!
+//! The lock is `flock` on `DIR/LOCK` (`File::try_lock`): the kernel drops it when the
+//! process ends, however it ends, so a crash never leaves a stale lock behind.
+use std::fs::{File, OpenOptions, TryLockError};
+use std::io::{Read, Seek, Write};
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+
+const NAME: &str = "LOCK";
+
+/// Held while the folder is in use; dropping it (or exiting) releases the folder.
+#[derive(Debug)]
+pub struct FolderLock {
+    _file: File,
+    pub dir: PathBuf,
+}
+
+/// Locks `dir` (creating it) for this process, or says which process holds it. `None`
+/// where the lock file can be neither created nor opened (a read-only folder that never
+/// had one): such a server runs unlocked, as it runs on with writes failing.
+pub fn acquire(dir: &Path) -> Result<Option<FolderLock>> {
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let path = dir.join(NAME);
+    let opened = OpenOptions::new().read(true).write(true).create(true).truncate(false).open(&path);
+    // flock needs no write access: a read-only folder's lock file still excludes.
+    let (mut file, writable) = match opened.map(|f| (f, true)).or_else(|_| File::open(&path).map(|f| (f, false))) {
+        Ok(opened) => opened,
+        Err(e) => {
+            tracing::warn!("cannot lock {}: {e}; a second server on it would not be refused", dir.display());
+            return Ok(None);
+        }
+    };
+    match file.try_lock() {
+        Ok(()) => {}
+        Err(TryLockError::WouldBlock) => {
+            let mut holder = String::new();
+            let _ = file.read_to_string(&mut holder);
+            let holder = holder.trim();
+            let by = if holder.is_empty() { String::new() } else { format!(" (pid {holder})") };
+            bail!(
+                "{} is in use by another agent-server{by}: stop that one first, or give this one another folder",
+                dir.display()
+            );
+        }
+        Err(TryLockError::Error(e)) => return Err(e).with_context(|| format!("locking {}", path.display())),
+    }
+    if writable {
+        // For the message above; the lock, not this text, is what excludes (a full disk
+        // may refuse the text, and is no reason not to start).
+        let _ = file.set_len(0).and_then(|()| file.rewind()).and_then(|()| write!(file, "{}", std::process::id()));
+    }
+    Ok(Some(FolderLock { _file: file, dir: dir.to_path_buf() }))
+}
+
+/// Locks each distinct folder of `dirs`. A folder inside another is locked too (the
+/// default replay folder, `CHECKPOINT_DIR/replay`): another server may name it alone.
+pub fn acquire_all<'a>(dirs: impl IntoIterator<Item = &'a Path>) -> Result<Vec<FolderLock>> {
+    let mut held: Vec<FolderLock> = vec![];
+    for dir in dirs {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        // Canonical, so that one folder under two names is locked once, not refused by itself.
+        let dir = dir.canonicalize().with_context(|| format!("resolving {}", dir.display()))?;
+        if held.iter().any(|lock| lock.dir == dir) {
+            continue;
+        }
+        held.extend(acquire(&dir)?);
+    }
+    Ok(held)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_second_holder_is_refused_with_the_first_ones_pid_until_it_lets_go() {
+        let dir = std::env::temp_dir().join(format!("reswm-lock-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let first = acquire(&dir).unwrap().unwrap();
+        // flock is per open file: a second open in this process conflicts as another process would.
+        let err = format!("{:#}", acquire(&dir).unwrap_err());
+        assert!(err.contains("in use by another agent-server"), "{err}");
+        assert!(err.contains(&format!("pid {}", std::process::id())), "{err}");
+        drop(first);
+        let again = acquire(&dir).unwrap().unwrap();
+        drop(again);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn each_folder_is_locked_once_under_any_name_and_a_refusal_lets_go_of_the_rest() {
+        let root = std::env::temp_dir().join(format!("reswm-lock-all-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        let (ckpt, inner, apart) = (root.join("ckpt"), root.join("ckpt/replay"), root.join("replay"));
+        let renamed = root.join("ckpt/../ckpt");
+        let held = acquire_all([ckpt.as_path(), inner.as_path(), renamed.as_path()]).unwrap();
+        assert_eq!(held.len(), 2);
+        let err = format!("{:#}", acquire_all([apart.as_path(), inner.as_path()]).unwrap_err());
+        assert!(err.contains("ckpt/replay is in use"), "{err}");
+        // The failed call let go of what it had taken before the refusal.
+        drop(acquire(&apart).unwrap().unwrap());
+        drop(held);
+        std::fs::remove_dir_all(&root).unwrap();
+    }
+}
