@@ -1,4 +1,7 @@
 """Predict: the world model's open-loop prediction over an episode a client sends back."""
+import threading
+import time
+
 import grpc
 import gymnasium as gym
 import numpy as np
@@ -69,6 +72,53 @@ def test_frames_of_the_right_shape_whose_error_falls_as_the_model_trains(server_
         assert version > 0
         # Observed and imagined steps alike are predicted far better than by the untrained model.
         assert errors[:5].mean() < 0.5 * before and errors[5:].mean() < 0.5 * before, (before, errors)
+
+
+def test_a_long_prediction_holds_up_no_act_and_a_third_one_meanwhile_is_refused(server_factory):
+    """Predict runs on a thread of its own: Acts of another session are answered while a
+    1000-step prediction is computed (on the acting thread each waited for all of it), and
+    with one computing and one waiting, a third gets RESOURCE_EXHAUSTED, not a queue."""
+    server = server_factory(args=["--set", "train.train_ratio=0"])
+    env = Slider()
+    with AgentClient(server.address, timeout=60) as c:
+        seen, taken = openl.record(c, env, 2, seed=0)
+        frames, actions = seen[:1] * 1000, taken[:1] * 999
+        session = c.open_session(env.observation_space, env.action_space)
+        obs, _ = env.reset(seed=1)
+        results = []
+
+        def predict():
+            try:
+                results.append(c.predict(frames, actions, context=10)[1])
+            except grpc.RpcError as e:
+                results.append(e)
+
+        first = threading.Thread(target=predict)
+        start = time.monotonic()
+        first.start()
+        time.sleep(0.1)
+        late = [threading.Thread(target=predict) for _ in range(2)]
+        for t in late:
+            t.start()
+        latencies = []
+        while first.is_alive():
+            t0 = time.monotonic()
+            action = session.act(obs)
+            latencies.append(time.monotonic() - t0)
+            obs, r, term, trunc, _ = env.step(action)
+            session.observe(obs, r, term, trunc)
+            if term or trunc:
+                obs, _ = env.reset()
+        took = time.monotonic() - start
+        for t in late:
+            t.join()
+    assert took > 0.3, f"the prediction took {took:.2f} s: too short to tell"
+    assert len(latencies) >= 5 and max(latencies) < took / 3, (took, latencies)
+    refused = [r for r in results if isinstance(r, grpc.RpcError)]
+    assert len(results) == 3 and len(refused) == 1, results
+    assert refused[0].code() == grpc.StatusCode.RESOURCE_EXHAUSTED and "one Predict at a time" in refused[0].details()
+    done = [r for r in results if not isinstance(r, grpc.RpcError)]
+    assert all(e.shape == (1000,) for e in done) and np.array_equal(done[0], done[1])
 
 
 def test_bad_predict_requests_get_clear_errors(server_factory):

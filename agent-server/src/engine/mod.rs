@@ -8,7 +8,8 @@
 //!   the reclaiming of idle sessions;
 //! - `acting.rs`: the policy with its weights, and a batch of `Act`s through it;
 //! - `recorder.rs`: each training session's episode, step by step, into replay;
-//! - `predict.rs`: the model's open-loop prediction over an episode a client sends.
+//! - `predict.rs`: the model's open-loop prediction over an episode a client sends,
+//!   checked here and computed by a thread of its own.
 mod acting;
 mod batching;
 mod predict;
@@ -30,6 +31,7 @@ use crate::publish::{Publication, Snapshot};
 use crate::spec::{EnvSpec, RawObs};
 use acting::Acting;
 use batching::Host;
+use predict::Predictor;
 pub use predict::{PredictIn, PredictOut};
 pub use recorder::Store;
 use session::Sessions;
@@ -107,6 +109,7 @@ pub struct Engine<A: Agent> {
     store: Store,
     publication: Arc<Publication>,
     trainer: TrainerHandle,
+    predictor: Predictor,
     last_reap: Instant,
 }
 
@@ -115,6 +118,7 @@ const REAP_EVERY: Duration = Duration::from_secs(1);
 
 impl<A: Agent> Engine<A> {
     fn new(cfg: Config, store: Store, publication: Arc<Publication>, trainer: TrainerHandle) -> Self {
+        let predictor = Predictor::spawn::<A>(cfg.clone());
         Engine {
             device: cfg.device(),
             cfg,
@@ -123,6 +127,7 @@ impl<A: Agent> Engine<A> {
             store,
             publication,
             trainer,
+            predictor,
             last_reap: Instant::now(),
         }
     }
@@ -219,9 +224,7 @@ impl<A: Agent> Host for Engine<A> {
             Command::Observe { items, reply } => {
                 let _ = reply.send(self.observe(items));
             }
-            Command::Predict { request, reply } => {
-                let _ = reply.send(self.predict(request));
-            }
+            Command::Predict { request, reply } => self.predict(request, reply),
         }
     }
 }
