@@ -1,5 +1,6 @@
 """Many envs from one process: VectorDriver, its autoreset, and the runner and harness over it."""
 import json
+import time
 
 import gymnasium as gym
 import numpy as np
@@ -78,6 +79,28 @@ def test_one_act_and_one_observe_per_step_final_observations_and_resets():
     assert [(e.env, e.length, e.ret) for e in episodes] == [(0, 2, 2.0), (1, 3, 3.0), (0, 2, 2.0), (0, 2, 2.0),
                                                              (1, 3, 3.0)]
     assert [e.index for e in episodes] == [0, 1, 2, 3, 4] and driver.episode_steps.tolist() == [0, 0]
+
+
+def test_when_one_session_is_reclaimed_all_are_reopened_and_none_left_open(server_factory):
+    server = server_factory(args=["--set", "act.session_idle_s=1"])
+    with AgentClient(server.address, timeout=30) as c:
+        driver = VectorDriver(countdowns([50, 50]), c)
+        driver.reset(seed=0)
+        driver(steps=2 * 4)
+        kept = driver.sessions[1]
+        obs = np.array([9, 0], np.float32)
+        deadline = time.monotonic() + 2.5
+        while time.monotonic() < deadline:  # session 1 keeps calling, session 0 idles
+            kept.act(obs)
+            kept.observe(obs, 0.0, False, False)
+            time.sleep(0.05)
+        assert c.status().sessions_reclaimed == 1
+        old = [s.id for s in driver.sessions]
+        driver(steps=2 * 3)  # the Act names session 0; the driver reopens both
+        st = c.status()
+        assert all(s.id not in old for s in driver.sessions)
+        # Session 1 was closed, not left open beside its successor: its episode is stored.
+        assert (st.open_sessions, st.sessions_reclaimed, st.episodes_stored) == (2, 1, 2)
 
 
 def test_every_episode_reaches_the_server_whole(client):

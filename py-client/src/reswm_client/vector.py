@@ -101,8 +101,7 @@ class VectorDriver(Callbacks):
         except grpc.RpcError as err:
             if not _dropped(err):
                 raise
-            for session in self.sessions:  # Session.act's recovery, for all at once
-                session._reopen(err.details())
+            self._recover(err.details())
             return self.client.act_many(list(zip(self.sessions, self._obs, strict=True)))
 
     def _observe(self, items: list) -> None:
@@ -111,8 +110,15 @@ class VectorDriver(Callbacks):
         except grpc.RpcError as err:
             if not _dropped(err):
                 raise
-            for session in self.sessions:  # the server no longer holds this step
-                session._reopen(err.details())
+            self._recover(err.details())  # the server no longer holds this step
+
+    def _recover(self, why: str) -> None:
+        """Session.act's recovery, for all at once. The call names one dropped session;
+        the others may still be open there, and are closed (their episodes stored) rather
+        than left for the server to reclaim."""
+        for session in self.sessions:
+            session.close()
+            session._reopen(why)
 
     def _reopen(self) -> None:
         for session in self.sessions:
