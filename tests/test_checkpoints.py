@@ -5,6 +5,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 import grpc
@@ -256,14 +257,18 @@ def test_a_second_server_on_a_run_folder_is_refused_while_the_first_runs(server_
     ckpt = tmp_path / "ckpt"
     first = server_factory(args=["--checkpoint-dir", str(ckpt)])
     with pytest.raises(RuntimeError, match=f"in use by another agent-server \\(pid {first.proc.pid}\\)"):
-        server_factory(args=["--checkpoint-dir", str(ckpt)])
-    # A replay folder of its own does not make the checkpoint folder free, nor the reverse.
+        server_factory(args=["--checkpoint-dir", str(ckpt), "--folder-wait-s", "0.5"])
+    # The default replay folder is locked in its own right, as another server may name it.
     with pytest.raises(RuntimeError, match="in use by another agent-server"):
-        server_factory(args=["--replay-dir", str(ckpt / "replay")])
+        server_factory(args=["--replay-dir", str(ckpt / "replay"), "--folder-wait-s", "0"])
     with AgentClient(first.address) as c:
         train_a_little(c)  # the refused starts removed nothing the first one writes
-    assert first.stop() == 0
+    # A start waits for a server that lets go meanwhile (a sweep run again after Ctrl-C).
+    stopping = threading.Timer(1.0, first.stop)
+    stopping.start()
     second = server_factory(args=["--checkpoint-dir", str(ckpt), *FROZEN])
+    stopping.join()
+    assert first.proc.returncode == 0 and second.wait_for("waiting up to 30 s for it to let go", timeout=1)
     with AgentClient(second.address) as c:
         assert c.status().steps_ingested == 200
 

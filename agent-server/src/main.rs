@@ -95,6 +95,11 @@ struct Args {
     #[arg(long)]
     exit_with_parent: bool,
 
+    /// Seconds a start waits for another agent-server to let go of the checkpoint or
+    /// replay folder (one still writing its final checkpoint) before it gives up.
+    #[arg(long, default_value_t = 30.0)]
+    folder_wait_s: f64,
+
     /// Print the resolved config as TOML and exit.
     #[arg(long)]
     print_config: bool,
@@ -165,6 +170,8 @@ fn run() -> Result<()> {
             .ok()
             .filter(|d| !d.is_zero())
             .context("--log-every-s must be a positive number of seconds")?,
+        folder_wait: std::time::Duration::try_from_secs_f64(args.folder_wait_s)
+            .context("--folder-wait-s must be a number of seconds, 0 or more")?,
     };
     let runtime =
         tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().context("tokio runtime")?;

@@ -50,6 +50,8 @@ pub struct Options {
     /// Where TensorBoard event files go (none without it), and how often they are written.
     pub logdir: Option<PathBuf>,
     pub log_every: Duration,
+    /// How long a start waits for another server to let go of the run's folders.
+    pub folder_wait: Duration,
 }
 
 impl Options {
@@ -67,6 +69,7 @@ impl Options {
             max_message_bytes: 64 << 20,
             logdir: None,
             log_every: Duration::from_secs(10),
+            folder_wait: Duration::from_secs(30),
         }
     }
 }
@@ -105,7 +108,7 @@ impl Server {
         let stats = Arc::new(Stats::default());
         let publication = Arc::new(Publication::default());
         let folders: Vec<PathBuf> = options.checkpoint_dir.iter().cloned().chain(options.replay_folder()).collect();
-        let locks = folder_lock::acquire_all(folders.iter().map(|d| d.as_path()))?;
+        let locks = folder_lock::acquire_all(folders.iter().map(|d| d.as_path()), options.folder_wait)?;
         if let Some(dir) = &options.checkpoint_dir {
             let removed = checkpoint::clean(dir);
             if removed > 0 {
