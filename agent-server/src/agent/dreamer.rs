@@ -54,9 +54,8 @@ impl Policy for DreamerPolicy {
         }
     }
 
-    fn build(cfg: &Config, spec: &EnvSpec) -> Self {
+    fn with_random_weights(cfg: &Config, spec: &EnvSpec) -> Self {
         let device = cfg.device();
-        tch::manual_seed(cfg.seed as i64);
         let (vs, model) = model::build(&cfg.model, spec, device);
         DreamerPolicy { vs, model, version: 0, device }
     }

@@ -58,7 +58,14 @@ pub trait Policy: Sized {
         None
     }
     /// A fresh policy for `spec`, initialised from `cfg.seed`, at version 0.
-    fn build(cfg: &Config, spec: &EnvSpec) -> Self;
+    fn build(cfg: &Config, spec: &EnvSpec) -> Self {
+        tch::manual_seed(cfg.seed as i64);
+        Self::with_random_weights(cfg, spec)
+    }
+    /// A policy for `spec` whose weights are drawn from libtorch's RNG as it stands, for
+    /// one that loads its weights next: reseeding that process-wide RNG mid-run (the
+    /// predict thread's copy) would restart the trainer's random draws from their start.
+    fn with_random_weights(cfg: &Config, spec: &EnvSpec) -> Self;
     /// Its weights, for the trainer to start from.
     fn weights(&self) -> Snapshot;
     /// New weights from the trainer (or a checkpoint), with their version.

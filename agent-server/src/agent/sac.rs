@@ -67,9 +67,8 @@ impl Policy for SacPolicy {
         None
     }
 
-    fn build(cfg: &Config, spec: &EnvSpec) -> Self {
+    fn with_random_weights(cfg: &Config, spec: &EnvSpec) -> Self {
         let device = cfg.device();
-        tch::manual_seed(cfg.seed as i64);
         let vs = nn::VarStore::new(device);
         let dtype = cfg.model.conv_dtype.kind();
         let nets = SacNets::new(&vs, channels(spec), spec.action.dim(), &cfg.sac, cfg.sac_parts(), dtype);

@@ -64,7 +64,7 @@ impl Predictor {
                 let mut model: Option<A::Policy> = None;
                 for job in rx {
                     let Job { spec, version, weights, request, reply } = job;
-                    let policy = model.get_or_insert_with(|| A::Policy::build(&cfg, &spec));
+                    let policy = model.get_or_insert_with(|| A::Policy::with_random_weights(&cfg, &spec));
                     if let Some(w) = &weights {
                         policy.load(w);
                     }

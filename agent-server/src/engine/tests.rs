@@ -4,6 +4,7 @@ use tch::{Device, Kind, Tensor};
 
 use super::*;
 use crate::agent::dreamer::Dreamer;
+use crate::agent::Taken;
 use crate::error::Error;
 use crate::learn::replay::Replay;
 use crate::learn::trainer::Request;
@@ -151,6 +152,57 @@ fn a_non_finite_action_fails_its_call_and_stores_nothing() {
     assert!(matches!(act(id).unwrap_err(), Error::Internal(_)));
     assert_eq!(Stats::get(&store.stats.steps_ingested), 1);
     assert!(matches!(observe(id).unwrap_err(), Error::FailedPrecondition(_)));
+    drop(engine);
+    thread.join().unwrap();
+}
+
+/// Predict on its thread answers with the weights acting has (a new version is handed
+/// over, an unchanged one is not copied again), and building that thread's model leaves
+/// libtorch's process-wide RNG going on, not reseeded from the start under the trainer.
+#[test]
+fn predict_uses_the_acting_weights_and_does_not_reseed_the_rng() {
+    let _rng = crate::torch_rng_lock();
+    let cfg = Config::preset("tiny").unwrap();
+    let spec =
+        EnvSpec { obs: ObsSpec::Vector { dim: 3 }, action: ActionSpace::Box { low: vec![-1.0], high: vec![1.0] } };
+    let publication = Arc::new(Publication::default());
+    let (trainer, requests) = TrainerHandle::detached();
+    let (engine, thread) = Engine::<Dreamer>::spawn(cfg.clone(), store(), publication.clone(), trainer, None);
+    let rt = tokio::runtime::Builder::new_current_thread().build().unwrap();
+    rt.block_on(engine.call(|reply| Command::Open { spec: spec.clone(), eval: true, peer: None, reply })).unwrap();
+    let Ok(Request::Start { weights, .. }) = requests.recv() else { panic!("no Start") };
+    let obs = |x: f32| RawObs { shape: vec![3], uint8: vec![], float: vec![x, 0.2, -0.3] };
+    let request = || PredictIn {
+        obs: (0..6).map(|t| obs(t as f32 / 6.0)).collect(),
+        taken: (0..5).map(|_| Taken { action: vec![0.3], residual: vec![0.1] }).collect(),
+        context: 2,
+    };
+    let predict = || rt.block_on(engine.call(|reply| Command::Predict { request: request(), reply })).unwrap();
+
+    // What a reseeded RNG would draw after a build of this policy.
+    let reseeded = {
+        let _ = <<Dreamer as Agent>::Policy as Policy>::build(&cfg, &spec);
+        Tensor::randn([8], (Kind::Float, Device::Cpu))
+    };
+    tch::manual_seed(1234);
+    let first = predict();
+    let after = Tensor::randn([8], (Kind::Float, Device::Cpu));
+    assert!(!after.allclose(&reseeded, 0.0, 0.0, false), "the predict thread reseeded libtorch's RNG");
+    assert_eq!(first.version, 0);
+
+    // New weights reach the predictions once acting has taken them.
+    let (vs, _) = model::build(&cfg.model, &spec, Device::Cpu);
+    weights.load_into(&vs);
+    tch::no_grad(|| {
+        for mut w in vs.trainable_variables() {
+            let _ = w.g_add_(&(w.randn_like() * 0.5));
+        }
+    });
+    publication.publish(|v| Snapshot::of(&vs, v));
+    let (again, newer) = (predict(), predict());
+    assert_eq!((again.version, newer.version), (1, 1));
+    assert_ne!(first.errors, again.errors);
+    assert_eq!(again.errors, newer.errors);
     drop(engine);
     thread.join().unwrap();
 }
