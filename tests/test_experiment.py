@@ -1,6 +1,7 @@
 """Experiment sweeps end to end: run folders, resume, and the report drawn from them."""
 import json
 import os
+import pathlib
 import pickle
 import shutil
 import signal
@@ -83,10 +84,13 @@ def test_a_sweep_of_a_plug_in_agent_runs_and_reports_it(tmp_path):
     assert "| RAD |" in table and "| RAD + ResWM |" in table and "694 ± 28" in table
 
 
-def test_a_killed_run_resumes_from_its_last_evaluation(tmp_path):
+@pytest.mark.parametrize("killed", ["group", "runner"])
+def test_a_killed_run_resumes_from_its_last_evaluation(tmp_path, killed):
     """A sweep's process (and its server) is killed with SIGKILL mid-run; the same sweep
     called again goes on from the last evaluation, with the server resuming from the
-    run's checkpoint and replay, and no evaluation point missing or twice."""
+    run's checkpoint and replay, and no evaluation point missing or twice. With the
+    runner alone killed, its server shuts down by itself (--exit-with-parent) and the
+    resumed sweep's server waits for it to let go of the run folder."""
     args = sweep_args(tmp_path) + ["--variants", "full", "--steps", "375", "--set", "train.checkpoint_every=5"]
     proc = subprocess.Popen([sys.executable, "-m", "reswm_client.experiment", *args], start_new_session=True,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -97,7 +101,10 @@ def test_a_killed_run_resumes_from_its_last_evaluation(tmp_path):
         if any(r["type"] == "eval" and r["agent_steps"] == 125 for r in rows):
             break
         time.sleep(0.2)
-    os.killpg(proc.pid, signal.SIGKILL)  # the runner and its server, as a preemption would
+    if killed == "group":
+        os.killpg(proc.pid, signal.SIGKILL)  # the runner and its server, as a preemption would
+    else:
+        os.kill(proc.pid, signal.SIGKILL)  # the runner alone (an OOM kill, a kill -9 of its pid)
     proc.wait()
     folder = metrics.parent
     assert not (folder / "summary.json").exists()
@@ -113,6 +120,21 @@ def test_a_killed_run_resumes_from_its_last_evaluation(tmp_path):
     log = (folder / "server.log").read_text()
     assert "resuming from" in log and "replay log" in log
     assert json.loads((folder / "summary.json").read_text())["final"]["return_mean"] >= 0
+    assert not _servers_on(folder), "a server of the killed sweep is still running"
+
+
+def _servers_on(folder):
+    """Running agent-server processes whose command line names ``folder``."""
+    found = []
+    for proc in pathlib.Path("/proc").glob("[0-9]*"):
+        try:
+            cmd = (proc / "cmdline").read_bytes().split(b"\0")
+            state = (proc / "stat").read_text().rsplit(")", 1)[1].split()[0]
+        except OSError:
+            continue
+        if state != "Z" and cmd[0].endswith(b"agent-server") and any(str(folder).encode() in c for c in cmd):
+            found.append(int(proc.name))
+    return found
 
 
 def test_a_larger_steps_takes_finished_runs_on_and_a_different_run_is_never_overwritten(tmp_path, capsys):
