@@ -17,6 +17,7 @@ import reswm_envs
 from helpers import run_episode, wait_for_gradient_steps
 from reswm_client import AgentClient
 from reswm_client._proto import agent_pb2 as pb
+from reswm_client.server import wait_until_free
 
 # What every checkpoint folder holds: the learner's components, the trainer's, and what
 # the checkpoint is of.
@@ -271,6 +272,22 @@ def test_a_second_server_on_a_run_folder_is_refused_while_the_first_runs(server_
     assert first.proc.returncode == 0 and second.wait_for("waiting up to 30 s for it to let go", timeout=1)
     with AgentClient(second.address) as c:
         assert c.status().steps_ingested == 200
+
+
+def test_a_folder_is_free_to_remove_only_once_its_server_has_let_go(server_factory, tmp_path):
+    ckpt = tmp_path / "ckpt"
+    wait_until_free(ckpt, timeout=0)  # no folder, no lock: free
+    server = server_factory(args=["--checkpoint-dir", str(ckpt)])
+    with pytest.raises(RuntimeError, match=f"still in use by an agent-server \\(pid {server.proc.pid}\\)"):
+        wait_until_free(ckpt, timeout=0.3)
+    stopping = threading.Timer(0.5, server.stop)
+    stopping.start()
+    start = time.monotonic()
+    wait_until_free(ckpt, timeout=30)  # the server lets go as the last thing before it exits
+    assert time.monotonic() - start >= 0.4
+    wait_until_free(ckpt, timeout=0)  # and the wait did not keep the lock itself
+    stopping.join()
+    assert server.proc.returncode == 0
 
 
 ORPHANING_PARENT = """

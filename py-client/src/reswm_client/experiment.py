@@ -42,7 +42,7 @@ from reswm_client.client import AgentClient
 from reswm_client.driver import Driver, Episode, RandomAgent
 from reswm_client.metrics import control_metrics
 from reswm_client.runner import env_kwargs
-from reswm_client.server import LocalServer
+from reswm_client.server import LocalServer, wait_until_free
 from reswm_client.vector import VectorDriver, default_mode, make_vector_env
 from reswm_envs import make_env
 
@@ -179,6 +179,7 @@ def run_one(spec: RunSpec, folder: pathlib.Path, progress=print, bar: bool = Fal
     kept = _resume_point(spec, folder)
     if kept is None:
         if folder.exists():
+            wait_until_free(folder / "ckpt")
             shutil.rmtree(folder)
         folder.mkdir(parents=True)
         (folder / "run.json").write_text(json.dumps(asdict(spec), indent=2))

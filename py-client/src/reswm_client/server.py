@@ -1,6 +1,7 @@
 """Starts and stops a local agent-server process (for the runner, scripts and tests)."""
 from __future__ import annotations
 
+import fcntl
 import os
 import pathlib
 import re
@@ -11,6 +12,27 @@ import time
 
 _REPO = pathlib.Path(__file__).resolve().parents[3]
 _LISTENING = re.compile(r"listening on (\S+:\d+)")
+
+
+def wait_until_free(folder: pathlib.Path, timeout: float = 60.0) -> None:
+    """Returns once no agent-server holds ``folder`` (its ``LOCK``; folder_lock.rs), so that
+    it may be removed: a killed runner's server may still be writing its final checkpoint
+    there, and removing the folder under it would let it and the next server both run."""
+    try:
+        f = open(pathlib.Path(folder) / "LOCK", "rb")
+    except FileNotFoundError:
+        return
+    with f:
+        deadline = time.monotonic() + timeout
+        while True:
+            try:
+                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)  # released when f closes
+                return
+            except BlockingIOError:
+                if time.monotonic() > deadline:
+                    holder = f.read().decode(errors="replace").strip() or "?"
+                    raise RuntimeError(f"{folder} is still in use by an agent-server (pid {holder})") from None
+                time.sleep(0.1)
 
 
 def default_binary() -> pathlib.Path:
