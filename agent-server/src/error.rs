@@ -41,6 +41,15 @@ impl Error {
     }
 }
 
+/// What a caught panic said (tch panics with libtorch's error text).
+pub fn panic_message(panic: &(dyn std::any::Any + Send)) -> String {
+    panic
+        .downcast_ref::<String>()
+        .cloned()
+        .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
+        .unwrap_or_else(|| "unknown panic".into())
+}
+
 impl From<Error> for Status {
     fn from(err: Error) -> Status {
         let code = match &err {

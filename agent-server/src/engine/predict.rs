@@ -4,6 +4,7 @@
 //! session's `Act` meanwhile. The acting thread now only checks the request and hands
 //! it, with the weights it acts with, to a `predict` thread that holds a model of its
 //! own; one prediction at a time, and a second one meanwhile is told to come back.
+use std::panic::{self, AssertUnwindSafe};
 use std::sync::mpsc;
 
 use tch::{Kind, Tensor};
@@ -69,7 +70,15 @@ impl Predictor {
                         policy.load(w);
                     }
                     debug_assert_eq!(policy.version(), version);
-                    let _ = reply.send(compute(policy, &spec, cfg.device(), request));
+                    // libtorch's errors (out of memory on a long pixel episode) are panics in
+                    // tch: that request fails and the thread, whose weights are intact, goes on.
+                    let out = panic::catch_unwind(AssertUnwindSafe(|| compute(policy, &spec, cfg.device(), request)))
+                        .unwrap_or_else(|panic| {
+                            let msg = crate::error::panic_message(&*panic);
+                            tracing::error!("Predict failed: {msg}");
+                            Err(Error::Internal(format!("Predict failed: {msg}")))
+                        });
+                    let _ = reply.send(out);
                 }
             })
             .expect("spawn predict thread");

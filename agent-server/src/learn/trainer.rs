@@ -146,11 +146,7 @@ impl Trainer {
                         stats.set_trainer(TrainerState::Failed, format!("{err:#}"));
                     }
                     Err(panic) => {
-                        let msg = panic
-                            .downcast_ref::<String>()
-                            .cloned()
-                            .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
-                            .unwrap_or_else(|| "unknown panic".into());
+                        let msg = crate::error::panic_message(&*panic);
                         tracing::error!("trainer panicked: {msg}");
                         stats.set_trainer(TrainerState::Failed, format!("panic: {msg}"));
                     }
