@@ -65,14 +65,15 @@ def test_each_plug_in_agent_improves_its_return(server_factory, agent, variant, 
     with AgentClient(server.address, timeout=30) as c:
         st = c.status()
         assert (st.agent, st.variant) == (agent, variant)
-        trained = returns(c, env, 200, eval=False, seed=0, wait=True)
+        trained = returns(c, env, 300, eval=False, seed=0, wait=True)
         final = returns(c, env, 10, eval=True, seed=1)
         st = c.status()
     # The first 10 episodes are the prefill's random actions.
     random = np.mean(trained[:10])
-    assert st.gradient_steps > 1500 and st.model_version > 0
+    assert st.gradient_steps > 2500 and st.model_version > 0
     # Acting at random earns ~6.7 (a standard deviation of ~0.2 over 10 episodes); these
-    # reach 7.8-9.6 in 200 episodes, and ~9 in 300.
+    # reach 7.8-9.6 in 200 episodes, and ~9 in 300 (at 200, deepmdp once ended at 6.2, in
+    # the full suite beside two training runs: which weights act when depends on timing).
     assert np.mean(final) > random + 0.8, (agent, variant, random, np.mean(final), dict(st.losses))
     assert ("actor/residual_kl" in st.losses) == (variant == "full")
     assert ("latent/transition" in st.losses) == (variant == "full" or agent == "deepmdp")
