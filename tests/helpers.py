@@ -1,4 +1,5 @@
 """Shared by the end-to-end tests: play episodes against the server, check what comes back."""
+import pathlib
 import time
 
 import numpy as np
@@ -30,6 +31,14 @@ def assert_residual_chain(records):
         np.testing.assert_allclose(rec.action, np.tanh(prev + rec.residual), rtol=0, atol=TANH_ATOL,
                                    err_msg=f"step {t}")
         prev = rec.action
+
+
+def running(pid):
+    """False once ``pid`` has exited (gone, or a zombie that init has not reaped yet)."""
+    try:
+        return pathlib.Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:  # gone (a read racing its exit can also say ESRCH)
+        return False
 
 
 def wait_for_gradient_steps(client, n, timeout=60.0):

@@ -14,7 +14,7 @@ import pytest
 from gymnasium import spaces
 
 import reswm_envs
-from helpers import run_episode, wait_for_gradient_steps
+from helpers import run_episode, running, wait_for_gradient_steps
 from reswm_client import AgentClient
 from reswm_client._proto import agent_pb2 as pb
 from reswm_client.server import wait_until_free
@@ -308,14 +308,6 @@ time.sleep(300)
 """
 
 
-def _running(pid):
-    """False once ``pid`` has exited (gone, or a zombie that init has not reaped yet)."""
-    try:
-        return pathlib.Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
-    except FileNotFoundError:
-        return False
-
-
 def test_a_server_shuts_down_when_the_process_that_started_it_is_killed(server_factory, tmp_path):
     """A SIGKILLed runner leaves its server without a parent: it shuts down as at SIGTERM
     (its final checkpoint is the only one, with checkpoint_every 0) and frees the folder."""
@@ -329,12 +321,12 @@ def test_a_server_shuts_down_when_the_process_that_started_it_is_killed(server_f
         parent.kill()
         parent.wait()
         deadline = time.monotonic() + 30
-        while _running(server_pid) and time.monotonic() < deadline:
+        while running(server_pid) and time.monotonic() < deadline:
             time.sleep(0.1)
-        assert not _running(server_pid), "the orphaned server is still running"
+        assert not running(server_pid), "the orphaned server is still running"
     finally:
         parent.kill()
-        if server_pid and _running(server_pid):
+        if server_pid and running(server_pid):
             os.kill(server_pid, signal.SIGKILL)
     final_steps = int((ckpt / "latest").read_text().strip().removeprefix("ckpt-"))
     assert final_steps >= 5

@@ -13,6 +13,7 @@ import tomllib
 
 import pytest
 
+from helpers import running
 from reswm_client import experiment, plots
 
 
@@ -129,10 +130,9 @@ def _servers_on(folder):
     for proc in pathlib.Path("/proc").glob("[0-9]*"):
         try:
             cmd = (proc / "cmdline").read_bytes().split(b"\0")
-            state = (proc / "stat").read_text().rsplit(")", 1)[1].split()[0]
         except OSError:
             continue
-        if state != "Z" and cmd[0].endswith(b"agent-server") and any(str(folder).encode() in c for c in cmd):
+        if cmd[0].endswith(b"agent-server") and any(str(folder).encode() in c for c in cmd) and running(proc.name):
             found.append(int(proc.name))
     return found
 
