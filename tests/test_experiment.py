@@ -86,12 +86,14 @@ def test_a_sweep_of_a_plug_in_agent_runs_and_reports_it(tmp_path):
 
 
 @pytest.mark.parametrize("killed", ["group", "runner"])
-def test_a_killed_run_resumes_from_its_last_evaluation(tmp_path, killed):
-    """A sweep's process (and its server) is killed with SIGKILL mid-run; the same sweep
-    called again goes on from the last evaluation, with the server resuming from the
-    run's checkpoint and replay, and no evaluation point missing or twice. With the
-    runner alone killed, its server shuts down by itself (--exit-with-parent) and the
-    resumed sweep's server waits for it to let go of the run folder."""
+def test_a_killed_run_resumes_where_its_server_left_off(tmp_path, killed):
+    """A sweep's process (and its server) is killed with SIGKILL mid-run, after a checkpoint
+    that counts steps past the last evaluation; the same sweep called again goes on from
+    those steps, with the server resuming from the run's checkpoint and replay, no
+    evaluation point missing or twice, and no env step counted twice (which would train the
+    run past its train ratio). With the runner alone killed, its server shuts down by
+    itself (--exit-with-parent) and the resumed sweep's server waits for it to let go of
+    the run folder."""
     args = sweep_args(tmp_path) + ["--variants", "full", "--steps", "375", "--set", "train.checkpoint_every=5"]
     proc = subprocess.Popen([sys.executable, "-m", "reswm_client.experiment", *args], start_new_session=True,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -99,9 +101,10 @@ def test_a_killed_run_resumes_from_its_last_evaluation(tmp_path, killed):
     deadline = time.monotonic() + 300
     while time.monotonic() < deadline and proc.poll() is None:
         rows = [json.loads(line) for line in metrics.read_text().splitlines()] if metrics.exists() else []
-        if any(r["type"] == "eval" and r["agent_steps"] == 125 for r in rows):
+        if any(r["type"] == "eval" and r["agent_steps"] == 125 for r in rows) and _checkpointed(metrics.parent) > 125:
             break
         time.sleep(0.2)
+    assert proc.poll() is None, "the sweep ended before it was killed"
     if killed == "group":
         os.killpg(proc.pid, signal.SIGKILL)  # the runner and its server, as a preemption would
     else:
@@ -115,13 +118,27 @@ def test_a_killed_run_resumes_from_its_last_evaluation(tmp_path, killed):
     evals = [r["agent_steps"] for r in rows if r["type"] == "eval"]
     assert evals == [0, 125, 250, 375]
     assert [r["type"] for r in rows].count("random") == 1
-    assert [r["agent_steps"] for r in rows if r["type"] == "resume"] == [125]
+    (resumed,) = [r["agent_steps"] for r in rows if r["type"] == "resume"]
+    assert 125 < resumed < 375
+    # The runner's step count and the server's agree all along: each env step counted once.
+    assert all(r["steps_ingested"] == r["agent_steps"] for r in rows if r["type"] == "eval")
+    assert json.loads((folder / "summary.json").read_text())["steps_ingested"] == 375
     walls = [r["wall_s"] for r in rows if r["type"] == "eval"]
     assert walls == sorted(walls)
     log = (folder / "server.log").read_text()
     assert "resuming from" in log and "replay log" in log
     assert json.loads((folder / "summary.json").read_text())["final"]["return_mean"] >= 0
     assert not _servers_on(folder), "a server of the killed sweep is still running"
+
+
+def _checkpointed(folder):
+    """Env steps the run's latest checkpoint counts (0 before its first)."""
+    try:
+        name = (folder / "ckpt" / "latest").read_text().strip()
+        state = tomllib.loads((folder / "ckpt" / name / "state.toml").read_text())
+    except (OSError, ValueError):
+        return 0
+    return state["counters"]["steps_ingested"]
 
 
 def _servers_on(folder):
@@ -190,3 +207,16 @@ def test_a_failed_side_by_side_run_reports_its_own_error(monkeypatch, capsys):
     again = pickle.loads(pickle.dumps(failed.value))
     assert str(again) == "DeadServer: StatusCode.UNAVAILABLE: Socket closed"
     assert "full seed 3:" in capsys.readouterr().out  # with the traceback, from the worker
+
+
+def test_a_resumed_run_goes_on_at_the_steps_its_server_counts():
+    rows = [{"type": "random", "returns": [0.0]}, {"type": "eval", "agent_steps": 0},
+            {"type": "train", "agent_steps": 150, "wall_s": 1.0}, {"type": "eval", "agent_steps": 200},
+            {"type": "train", "agent_steps": 260, "wall_s": 2.0}]
+    kept, at = experiment._cut(rows, 230)
+    assert at == 230 and kept == rows[:4]  # the episode that ended after 230 steps is done again
+    kept, at = experiment._cut(rows, 260)
+    assert at == 260 and kept == rows
+    # A server that counts fewer steps than the last evaluation (its files are gone) goes on from that evaluation.
+    kept, at = experiment._cut(rows, 0)
+    assert at == 200 and kept == rows[:4]

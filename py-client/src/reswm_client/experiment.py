@@ -153,8 +153,8 @@ def _extend(spec: RunSpec, folder: pathlib.Path) -> None:
 
 
 def _resume_point(spec: RunSpec, folder: pathlib.Path) -> list[dict] | None:
-    """The metrics of an unfinished run of this same spec, up to its last evaluation
-    (what came after it is done again); None where there is nothing to resume."""
+    """The metrics of an unfinished run of this same spec (whole lines, from its random
+    baseline on), where it evaluated at least once; None where there is nothing to resume."""
     if _recorded(folder) != _as_recorded(spec):
         return None
     try:
@@ -167,14 +167,25 @@ def _resume_point(spec: RunSpec, folder: pathlib.Path) -> list[dict] | None:
             rows.append(json.loads(line))
         except ValueError:  # a line the stopped run was writing
             break
-    evals = [i for i, r in enumerate(rows) if r.get("type") == "eval"]  # (resume rows stay in place)
-    return rows[: evals[-1] + 1] if evals and rows[0].get("type") == "random" else None
+    has_eval = any(r.get("type") == "eval" for r in rows)
+    return rows if has_eval and rows and rows[0].get("type") == "random" else None
+
+
+def _cut(rows: list[dict], ingested: int) -> tuple[list[dict], int]:
+    """Where a resumed run goes on: at the env steps its server counts (its checkpoint's and
+    replay log's), which can be past the last evaluation. The steps after that evaluation
+    are in replay and in the train ratio's count, so collecting them again would train the
+    run on more steps than it is asked to. Only where the server counts fewer (its files are
+    gone) does it go on at the last evaluation. Returns the rows up to that point, and it."""
+    last_eval = max(r["agent_steps"] for r in rows if r.get("type") == "eval")
+    at = max(ingested, last_eval)
+    return [r for r in rows if r.get("agent_steps", 0) <= at], at
 
 
 def run_one(spec: RunSpec, folder: pathlib.Path, progress=print, bar: bool = False) -> dict:
     """Trains and evaluates one agent; writes its folder; returns its summary. A run that
-    stopped part-way (preempted, killed) goes on from its last evaluation: its server
-    resumes from the checkpoint and replay in ``ckpt/``, and metrics.jsonl goes on.
+    stopped part-way (preempted, killed) goes on where its server's checkpoint and replay
+    log in ``ckpt/`` leave it (``_cut``), and metrics.jsonl goes on.
     ``bar``: a progress bar over the run's agent steps (the progress lines print above it)."""
     kept = _resume_point(spec, folder)
     if kept is None:
@@ -186,34 +197,37 @@ def run_one(spec: RunSpec, folder: pathlib.Path, progress=print, bar: bool = Fal
     env = make_env(spec.env, **spec.env_args)
     eval_env = make_env(spec.env, **spec.env_args)
     repeat = getattr(env, "action_repeat", 1)
-    metrics = open(folder / "metrics.jsonl", "w")
-
-    def log(record: dict) -> None:
-        metrics.write(json.dumps(record) + "\n")
-        metrics.flush()
-
-    if kept is None:
-        rand = random_returns(eval_env, spec.random_episodes, spec.seed)
-        log({"type": "random", "returns": rand, "mean": float(np.mean(rand))})
-    else:
-        for row in kept:
-            log(row)
-        rand = kept[0]["returns"]
-        progress(f"{spec.variant:>8} seed {spec.seed} | resuming at step {kept[-1]['agent_steps']}")
-    evals = [r for r in (kept or []) if r["type"] == "eval"]
-    # Where the run stands: its last evaluation's step, clock and waiting.
-    base = evals[-1]["agent_steps"] if evals else 0
-    if evals:
-        log({"type": "resume", "agent_steps": base, "env_steps": base * repeat, "wall_s": evals[-1]["wall_s"]})
     args = ["--seed", str(spec.seed), "--agent", spec.agent, "--variant", spec.variant,
             "--checkpoint-dir", str(folder / "ckpt"), "--logdir", str(folder / "tb")]
     for s in spec.overrides:
         args += ["--set", s]
     with LocalServer(preset=spec.preset, args=tuple(args), log_path=folder / "server.log") as server, \
             AgentClient(server.address) as client:
-        (folder / "config.toml").write_text(client.status().config_toml)
-        start = time.monotonic() - (evals[-1]["wall_s"] if evals else 0.0)
-        waited = evals[-1]["waited_s"] if evals else 0.0
+        status = client.status()
+        (folder / "config.toml").write_text(status.config_toml)
+        metrics = open(folder / "metrics.jsonl", "w")
+
+        def log(record: dict) -> None:
+            metrics.write(json.dumps(record) + "\n")
+            metrics.flush()
+
+        base, waited = 0, 0.0
+        if kept is None:
+            rand = random_returns(eval_env, spec.random_episodes, spec.seed)
+            log({"type": "random", "returns": rand, "mean": float(np.mean(rand))})
+            start = time.monotonic()
+        else:
+            kept, base = _cut(kept, status.steps_ingested)
+            for row in kept:
+                log(row)
+            rand = kept[0]["returns"]
+            # The run's clock and waiting as its last kept row has them.
+            start = time.monotonic() - next(r["wall_s"] for r in reversed(kept) if "wall_s" in r)
+            waited = next((r["waited_s"] for r in reversed(kept) if "waited_s" in r), 0.0)
+            progress(f"{spec.variant:>8} seed {spec.seed} | resuming at step {base}")
+            log({"type": "resume", "agent_steps": base, "env_steps": base * repeat,
+                 "wall_s": round(time.monotonic() - start, 1)})
+        evals = [r for r in (kept or []) if r["type"] == "eval"]
         if spec.envs > 1:
             train_envs = make_vector_env(spec.env, spec.envs, spec.env_args, default_mode(spec.env, spec.env_args))
             driver = VectorDriver(train_envs, client)
@@ -223,9 +237,9 @@ def run_one(spec: RunSpec, folder: pathlib.Path, progress=print, bar: bool = Fal
         @driver.on_episode
         def train_episode(ep: Episode) -> None:
             nonlocal waited
-            log({"type": "train", "agent_steps": base + driver.steps, "return": ep.ret,
-                 "wall_s": round(time.monotonic() - start, 1)})
             waited += wait_for_trainer(client)
+            log({"type": "train", "agent_steps": base + driver.steps, "return": ep.ret,
+                 "wall_s": round(time.monotonic() - start, 1), "waited_s": round(waited, 1)})
 
         meter = tqdm(total=spec.steps, initial=base, unit="step", dynamic_ncols=True, disable=not bar)
         if bar:
@@ -236,9 +250,12 @@ def run_one(spec: RunSpec, folder: pathlib.Path, progress=print, bar: bool = Fal
                 meter.update(step.n)
 
         driver.reset(seed=spec.seed + base)
+        # The first evaluation due: at 0, or the first multiple of eval_every a resumed run has not logged.
+        next_eval = -(-base // spec.eval_every) * spec.eval_every
         while True:
             steps = base + driver.steps
-            if not (evals and evals[-1]["agent_steps"] == steps):  # else logged before a stop
+            due = steps >= next_eval or steps >= spec.steps
+            if due and not (evals and evals[-1]["agent_steps"] == steps):  # else logged before a stop
                 episodes = evaluate(client, eval_env, spec.eval_episodes, seed=10_000 + steps)
                 if spec.agent == "dreamer":  # the world model's open-loop prediction, as a PNG
                     try:
@@ -255,6 +272,7 @@ def run_one(spec: RunSpec, folder: pathlib.Path, progress=print, bar: bool = Fal
                     "env_steps": steps * repeat,
                     "wall_s": round(elapsed, 1),
                     "gradient_steps": s.gradient_steps,
+                    "steps_ingested": s.steps_ingested,
                     "model_version": s.model_version,
                     "train_ratio": s.train_ratio,
                     "waited_s": round(waited, 1),
@@ -274,9 +292,11 @@ def run_one(spec: RunSpec, folder: pathlib.Path, progress=print, bar: bool = Fal
                 progress(f"{spec.variant:>8} seed {spec.seed} | step {steps:>7}/{spec.steps} | eval "
                          f"{row['return_mean']:7.1f} ± {row['return_std']:5.1f} | {rate:5.2f} grad/s | "
                          f"{elapsed / 60:5.1f} min, ~{left / 60:5.1f} min left")
+            if due:
+                next_eval = (steps // spec.eval_every + 1) * spec.eval_every
             if steps >= spec.steps:
                 break
-            driver(steps=min(spec.eval_every, spec.steps - steps))
+            driver(steps=min(next_eval, spec.steps) - steps)
         meter.close()
         if spec.envs > 1:
             driver.close()
@@ -293,6 +313,7 @@ def run_one(spec: RunSpec, folder: pathlib.Path, progress=print, bar: bool = Fal
         "env_steps": spec.steps * repeat,
         "wall_s": round(seconds, 1),
         "gradient_steps": final.gradient_steps,
+        "steps_ingested": final.steps_ingested,
         "gradient_steps_per_s": final.gradient_steps / seconds,
         "random_mean": float(np.mean(rand)),
         "final": {k: last[k] for k in last if k.endswith("_mean") or k == "return_std"},
