@@ -2,6 +2,7 @@
 //! between batches), and one batch of checked `Act`s through it. Once the replies are
 //! out, the policy prepares these sessions' next steps while their clients step their envs.
 use std::collections::HashSet;
+use std::panic::{self, AssertUnwindSafe};
 
 use super::batching::{unique, Call};
 use super::recorder::frames;
@@ -67,7 +68,22 @@ impl<A: Agent> Engine<A> {
             let ids: Vec<u64> = good.iter().flat_map(|(_, items)| items.iter().map(|(s, _)| *s)).collect();
             ids.iter().collect::<HashSet<_>>().len() == ids.len()
         });
-        let mut choices = self.forward(&good).into_iter();
+        // libtorch's errors (out of memory in a large batch) are panics in tch. The forward
+        // pass changes no session, so its calls fail alone and acting goes on.
+        let choices = match panic::catch_unwind(AssertUnwindSafe(|| self.forward(&good))) {
+            Ok(choices) => choices,
+            Err(panic) => {
+                let msg = crate::error::panic_message(&*panic);
+                tracing::error!("the acting model failed on a batch of {} calls: {msg}", good.len());
+                for (reply, _) in good {
+                    let _ = reply.send(Err(Error::Internal(format!(
+                        "the acting model failed on this Act ({msg}); nothing of it was stored, act again"
+                    ))));
+                }
+                return;
+            }
+        };
+        let mut choices = choices.into_iter();
         let mut acted = HashSet::new();
         for (reply, items) in good {
             let choices: Vec<_> = choices.by_ref().take(items.len()).collect();
@@ -84,7 +100,11 @@ impl<A: Agent> Engine<A> {
             let _ = reply.send(Ok(self.apply(items, choices)));
         }
         let acting = self.acting.as_ref().expect("checked");
-        acting.policy.prepare(self.sessions.memories(&acted));
+        // A prepared step is only a head start: one that failed is computed at the next Act.
+        let memories = self.sessions.memories(&acted);
+        if let Err(panic) = panic::catch_unwind(AssertUnwindSafe(|| acting.policy.prepare(memories))) {
+            tracing::error!("preparing the next steps failed: {}", crate::error::panic_message(&*panic));
+        }
     }
 
     /// Everything about an `Act` that can be wrong, checked before any state changes.

@@ -16,6 +16,7 @@ mod predict;
 mod recorder;
 mod session;
 
+use std::panic::{self, AssertUnwindSafe};
 use std::sync::mpsc;
 use std::sync::Arc;
 use std::thread::JoinHandle;
@@ -25,7 +26,7 @@ use tokio::sync::oneshot;
 
 use crate::agent::{Agent, Policy};
 use crate::config::Config;
-use crate::error::Error;
+use crate::error::{self, Error};
 use crate::learn::trainer::TrainerHandle;
 use crate::publish::{Publication, Snapshot};
 use crate::spec::{EnvSpec, RawObs};
@@ -96,7 +97,8 @@ impl EngineHandle {
     pub async fn call<T>(&self, make: impl FnOnce(Reply<T>) -> Command) -> Result<T, Error> {
         let (reply, rx) = oneshot::channel();
         self.tx.send(make(reply)).map_err(|_| Error::ShuttingDown)?;
-        rx.await.map_err(|_| Error::ShuttingDown)?
+        // The thread drops a reply unanswered only when it failed on that command.
+        rx.await.map_err(|_| Error::Internal("the acting thread failed on this request (see the server log)".into()))?
     }
 }
 
@@ -178,15 +180,22 @@ impl<A: Agent> Engine<A> {
                     Err(mpsc::RecvTimeoutError::Disconnected) => return,
                 },
             };
-            self.take_weights();
-            match cmd {
-                Command::Act { items, reply } => {
-                    let window = Duration::from_micros(self.cfg.act.batch_window_us);
-                    let gathered = batching::gather(self, (reply, items), &rx, window, self.cfg.act.max_batch);
-                    pending = gathered.left;
-                    self.act(gathered.calls);
+            // A panic (a libtorch error) fails the commands it was serving, whose replies
+            // drop unanswered, and not the thread that serves every other session.
+            let served = panic::catch_unwind(AssertUnwindSafe(|| {
+                self.take_weights();
+                match cmd {
+                    Command::Act { items, reply } => {
+                        let window = Duration::from_micros(self.cfg.act.batch_window_us);
+                        let gathered = batching::gather(self, (reply, items), &rx, window, self.cfg.act.max_batch);
+                        pending = gathered.left;
+                        self.act(gathered.calls);
+                    }
+                    other => self.serve(other),
                 }
-                other => self.serve(other),
+            }));
+            if let Err(panic) = served {
+                tracing::error!("the acting thread failed on a command: {}", error::panic_message(&*panic));
             }
         }
     }

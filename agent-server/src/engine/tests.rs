@@ -206,3 +206,132 @@ fn predict_uses_the_acting_weights_and_does_not_reseed_the_rng() {
     drop(engine);
     thread.join().unwrap();
 }
+
+/// The world model's policy, failing as libtorch fails (a panic in tch) where a test asks:
+/// in the forward pass or prediction of observations that start with [`FAIL_ON`], in
+/// `prepare` while [`PREPARE_FAILS`] is set, and in loading weights of version [`BAD_VERSION`].
+struct Fragile(<Dreamer as Agent>::Policy);
+struct FragileAgent;
+const FAIL_ON: f64 = 13.0;
+const BAD_VERSION: u64 = 666;
+static PREPARE_FAILS: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+impl Agent for FragileAgent {
+    type Policy = Fragile;
+    type Learner = <Dreamer as Agent>::Learner;
+}
+
+impl Policy for Fragile {
+    type Memory = <<Dreamer as Agent>::Policy as Policy>::Memory;
+    fn with_random_weights(cfg: &Config, spec: &EnvSpec) -> Self {
+        Fragile(Policy::with_random_weights(cfg, spec))
+    }
+    fn weights(&self) -> Snapshot {
+        self.0.weights()
+    }
+    fn load(&mut self, weights: &Snapshot) {
+        assert_ne!(weights.version, BAD_VERSION, "a test's failing load");
+        self.0.load(weights)
+    }
+    fn version(&self) -> u64 {
+        self.0.version()
+    }
+    fn parameters(&self) -> usize {
+        self.0.parameters()
+    }
+    fn act(&self, steps: &[crate::agent::Step<'_, Self::Memory>]) -> Vec<crate::agent::Choice<Self::Memory>> {
+        if steps.iter().any(|s| s.obs.double_value(&[0, 0]) == FAIL_ON) {
+            panic!("a test's failing forward pass");
+        }
+        self.0.act(steps)
+    }
+    fn prepare(&self, memories: Vec<&mut Self::Memory>) {
+        if PREPARE_FAILS.load(std::sync::atomic::Ordering::SeqCst) {
+            panic!("a test's failing prepare");
+        }
+        self.0.prepare(memories)
+    }
+    fn predict(
+        &self,
+        obs: &Tensor,
+        taken: &[Taken],
+        context: usize,
+    ) -> std::result::Result<crate::agent::Prediction, String> {
+        if obs.double_value(&[0, 0]) == FAIL_ON {
+            panic!("a test's failing prediction");
+        }
+        self.0.predict(obs, taken, context)
+    }
+}
+
+/// A panic while acting (libtorch out of memory, a shape bug) fails the calls it was
+/// serving with INTERNAL and nothing else: the session that hit it and the others act on,
+/// nothing of the failed step is stored, and the acting thread is still there.
+#[test]
+fn a_panic_while_acting_fails_those_calls_and_acting_goes_on() {
+    let _rng = crate::torch_rng_lock();
+    let cfg = Config::preset("tiny").unwrap();
+    let spec =
+        EnvSpec { obs: ObsSpec::Vector { dim: 3 }, action: ActionSpace::Box { low: vec![-1.0], high: vec![1.0] } };
+    let (publication, store) = (Arc::new(Publication::default()), store());
+    let (trainer, requests) = TrainerHandle::detached();
+    let (engine, thread) =
+        Engine::<FragileAgent>::spawn(cfg.clone(), store.clone(), publication.clone(), trainer, None);
+    let rt = tokio::runtime::Builder::new_current_thread().build().unwrap();
+    let open =
+        || rt.block_on(engine.call(|reply| Command::Open { spec: spec.clone(), eval: false, peer: None, reply }));
+    let (id, _) = open().unwrap();
+    let (other, _) = open().unwrap();
+    let obs = |x: f32| RawObs { shape: vec![3], uint8: vec![], float: vec![x, 0.2, 0.3] };
+    let act = |id, x| rt.block_on(engine.call(|reply| Command::Act { items: vec![(id, obs(x))], reply }));
+    let observe = |id| {
+        let step = TransitionIn { session: id, reward: 1.0, terminated: false, truncated: false, final_obs: None };
+        rt.block_on(engine.call(|reply| Command::Observe { items: vec![step], reply }))
+    };
+
+    let err = act(id, FAIL_ON as f32).unwrap_err();
+    assert!(matches!(&err, Error::Internal(m) if m.contains("a test's failing forward pass")), "{err:?}");
+    // Nothing moved: the session may act again (not "Observe first"), the other acts.
+    act(id, 0.1).unwrap();
+    observe(id).unwrap();
+    act(other, 0.1).unwrap();
+    observe(other).unwrap();
+    assert_eq!(Stats::get(&store.stats.steps_ingested), 2);
+
+    // A failed prepare costs only its head start: the next step is computed whole.
+    PREPARE_FAILS.store(true, std::sync::atomic::Ordering::SeqCst);
+    act(id, 0.2).unwrap();
+    PREPARE_FAILS.store(false, std::sync::atomic::Ordering::SeqCst);
+    observe(id).unwrap();
+    act(id, 0.3).unwrap();
+    observe(id).unwrap();
+
+    // A panic outside the forward pass (here taking new weights) fails the command it
+    // came with; the thread serves the next with the weights it had.
+    let Ok(Request::Start { weights, .. }) = requests.recv() else { panic!("no Start") };
+    let (vs, _) = model::build(&cfg.model, &spec, Device::Cpu);
+    weights.load_into(&vs);
+    publication.resume_at(BAD_VERSION - 1);
+    assert_eq!(publication.publish(|v| Snapshot::of(&vs, v)), BAD_VERSION);
+    let err = act(other, 0.4).unwrap_err();
+    assert!(matches!(&err, Error::Internal(m) if m.contains("acting thread failed")), "{err:?}");
+    let got = act(other, 0.4).unwrap();
+    assert_eq!(got[0].version, 0);
+    observe(other).unwrap();
+    assert_eq!(Stats::get(&store.stats.steps_ingested), 5);
+
+    // The predict thread, likewise: that request fails, the next is answered.
+    let predict = |x: f32| {
+        let request = PredictIn {
+            obs: (0..4).map(|t| obs(if t == 0 { x } else { 0.1 })).collect(),
+            taken: (0..3).map(|_| Taken { action: vec![0.3], residual: vec![0.1] }).collect(),
+            context: 2,
+        };
+        rt.block_on(engine.call(|reply| Command::Predict { request, reply }))
+    };
+    let err = predict(FAIL_ON as f32).unwrap_err();
+    assert!(matches!(&err, Error::Internal(m) if m.contains("a test's failing prediction")), "{err:?}");
+    assert_eq!(predict(0.1).unwrap().errors.len(), 4);
+    drop(engine);
+    thread.join().unwrap();
+}
