@@ -55,6 +55,17 @@ def test_sweep_writes_run_folders_resumes_and_reports(tmp_path, capsys):
     summaries[0].unlink()
     assert experiment.main(sweep_args(tmp_path)) == 0
     assert summaries[0].exists() and summaries[1].stat().st_mtime_ns == stamps[summaries[1]]
+    # One whose ckpt/ is gone too is run again from zero, not gone on with a new model.
+    folder = summaries[0].parent
+    summaries[0].unlink()
+    shutil.rmtree(folder / "ckpt")
+    capsys.readouterr()
+    assert experiment.main(sweep_args(tmp_path)) == 0
+    assert "fewer than its last evaluation's 250" in capsys.readouterr().out
+    rows = [json.loads(line) for line in (folder / "metrics.jsonl").read_text().splitlines()]
+    assert [r["type"] for r in rows].count("resume") == 0
+    assert [r["agent_steps"] for r in rows if r["type"] == "eval"] == [0, 125, 250]
+    assert json.loads(summaries[0].read_text())["steps_ingested"] == 250
 
     assert plots.main([str(tmp_path / "t"), "--budgets", "1000,2000,3000"]) == 0
     report = tmp_path / "t" / "report"
@@ -217,6 +228,7 @@ def test_a_resumed_run_goes_on_at_the_steps_its_server_counts():
     assert at == 230 and kept == rows[:4]  # the episode that ended after 230 steps is done again
     kept, at = experiment._cut(rows, 260)
     assert at == 260 and kept == rows
-    # A server that counts fewer steps than the last evaluation (its files are gone) goes on from that evaluation.
-    kept, at = experiment._cut(rows, 0)
-    assert at == 200 and kept == rows[:4]
+    assert experiment._cut(rows, 200) == (rows[:4], 200)
+    # A server that counts fewer steps than the last evaluation (its files are gone) cannot go on.
+    with pytest.raises(experiment._StateGone, match="counts 199 env steps, fewer than its last evaluation's 200"):
+        experiment._cut(rows, 199)

@@ -171,23 +171,37 @@ def _resume_point(spec: RunSpec, folder: pathlib.Path) -> list[dict] | None:
     return rows if has_eval and rows and rows[0].get("type") == "random" else None
 
 
+class _StateGone(Exception):
+    """A run's metrics go further than its server's checkpoint and replay."""
+
+
 def _cut(rows: list[dict], ingested: int) -> tuple[list[dict], int]:
     """Where a resumed run goes on: at the env steps its server counts (its checkpoint's and
     replay log's), which can be past the last evaluation. The steps after that evaluation
     are in replay and in the train ratio's count, so collecting them again would train the
-    run on more steps than it is asked to. Only where the server counts fewer (its files are
-    gone) does it go on at the last evaluation. Returns the rows up to that point, and it."""
+    run on more steps than it is asked to. Returns the rows up to that point, and it; a
+    server that counts fewer steps than the last evaluation (``ckpt/`` gone) cannot go on."""
     last_eval = max(r["agent_steps"] for r in rows if r.get("type") == "eval")
-    at = max(ingested, last_eval)
-    return [r for r in rows if r.get("agent_steps", 0) <= at], at
+    if ingested < last_eval:
+        raise _StateGone(f"its server counts {ingested} env steps, fewer than its last evaluation's "
+                         f"{last_eval} (its ckpt/ is gone or was cut short)")
+    return [r for r in rows if r.get("agent_steps", 0) <= ingested], ingested
 
 
 def run_one(spec: RunSpec, folder: pathlib.Path, progress=print, bar: bool = False) -> dict:
     """Trains and evaluates one agent; writes its folder; returns its summary. A run that
     stopped part-way (preempted, killed) goes on where its server's checkpoint and replay
-    log in ``ckpt/`` leave it (``_cut``), and metrics.jsonl goes on.
+    log in ``ckpt/`` leave it (``_cut``), and metrics.jsonl goes on; one whose ``ckpt/``
+    no longer holds what its metrics say is run again from zero, not mixed with a new model.
     ``bar``: a progress bar over the run's agent steps (the progress lines print above it)."""
-    kept = _resume_point(spec, folder)
+    try:
+        return _run(spec, folder, progress, bar, _resume_point(spec, folder))
+    except _StateGone as gone:
+        progress(f"{spec.variant:>8} seed {spec.seed} | {gone}: starting it again from zero")
+        return _run(spec, folder, progress, bar, None)
+
+
+def _run(spec: RunSpec, folder: pathlib.Path, progress, bar: bool, kept: list[dict] | None) -> dict:
     if kept is None:
         if folder.exists():
             wait_until_free(folder / "ckpt")
@@ -204,6 +218,8 @@ def run_one(spec: RunSpec, folder: pathlib.Path, progress=print, bar: bool = Fal
     with LocalServer(preset=spec.preset, args=tuple(args), log_path=folder / "server.log") as server, \
             AgentClient(server.address) as client:
         status = client.status()
+        if kept is not None:
+            kept, base = _cut(kept, status.steps_ingested)
         (folder / "config.toml").write_text(status.config_toml)
         metrics = open(folder / "metrics.jsonl", "w")
 
@@ -211,13 +227,13 @@ def run_one(spec: RunSpec, folder: pathlib.Path, progress=print, bar: bool = Fal
             metrics.write(json.dumps(record) + "\n")
             metrics.flush()
 
-        base, waited = 0, 0.0
+        waited = 0.0
         if kept is None:
+            base = 0
             rand = random_returns(eval_env, spec.random_episodes, spec.seed)
             log({"type": "random", "returns": rand, "mean": float(np.mean(rand))})
             start = time.monotonic()
         else:
-            kept, base = _cut(kept, status.steps_ingested)
             for row in kept:
                 log(row)
             rand = kept[0]["returns"]
