@@ -17,6 +17,49 @@ fn store() -> Store {
     Store { replay: Arc::new(Mutex::new(Replay::new(10_000))), stats: Arc::new(Stats::default()), log: None }
 }
 
+/// Observations of 3 floats, one action in [-1, 1].
+fn vector_spec() -> EnvSpec {
+    EnvSpec { obs: ObsSpec::Vector { dim: 3 }, action: ActionSpace::Box { low: vec![-1.0], high: vec![1.0] } }
+}
+
+/// An engine on its acting thread, and a runtime to call it from.
+struct Running {
+    rt: tokio::runtime::Runtime,
+    engine: EngineHandle,
+    thread: JoinHandle<()>,
+}
+
+impl Running {
+    fn spawn<A: Agent>(cfg: &Config, store: Store, publication: &Arc<Publication>, trainer: TrainerHandle) -> Self {
+        let (engine, thread) = Engine::<A>::spawn(cfg.clone(), store, publication.clone(), trainer, None);
+        Running { rt: tokio::runtime::Builder::new_current_thread().build().unwrap(), engine, thread }
+    }
+
+    fn call<T>(&self, make: impl FnOnce(Reply<T>) -> Command) -> Result<T, Error> {
+        self.rt.block_on(self.engine.call(make))
+    }
+
+    fn open(&self, spec: &EnvSpec, eval: bool) -> u64 {
+        self.call(|reply| Command::Open { spec: spec.clone(), eval, peer: None, reply }).unwrap().0
+    }
+
+    fn act(&self, id: u64, obs: RawObs) -> Result<Vec<ActionOut>, Error> {
+        self.call(|reply| Command::Act { items: vec![(id, obs)], reply })
+    }
+
+    /// A step of reward 1, the episode going on.
+    fn observe(&self, id: u64) -> Result<u64, Error> {
+        let step = TransitionIn { session: id, reward: 1.0, terminated: false, truncated: false, final_obs: None };
+        self.call(|reply| Command::Observe { items: vec![step], reply })
+    }
+
+    /// Drops the only handle, which ends the thread's loop, and joins it.
+    fn stop(self) {
+        drop(self.engine);
+        self.thread.join().unwrap();
+    }
+}
+
 /// Polling waits for a command that comes soon, and not at all while the trainer is
 /// inside a gradient step.
 #[test]
@@ -56,10 +99,8 @@ fn prepared_steps_match_the_full_acting_pass_across_new_weights() {
     };
     let publication = Arc::new(Publication::default());
     let (trainer, requests) = TrainerHandle::detached();
-    let (engine, thread) = Engine::<Dreamer>::spawn(cfg.clone(), store(), publication.clone(), trainer, None);
-    let rt = tokio::runtime::Builder::new_current_thread().build().unwrap();
-    let (id, _) =
-        rt.block_on(engine.call(|reply| Command::Open { spec: spec.clone(), eval: true, peer: None, reply })).unwrap();
+    let engine = Running::spawn::<Dreamer>(&cfg, store(), &publication, trainer);
+    let id = engine.open(&spec, true);
     let Ok(Request::Start { weights, .. }) = requests.recv() else { panic!("no Start") };
     let (vs, reference) = model::build(&cfg.model, &spec, Device::Cpu);
     weights.load_into(&vs);
@@ -82,7 +123,7 @@ fn prepared_steps_match_the_full_acting_pass_across_new_weights() {
             assert_eq!(publication.publish(|v| Snapshot::of(&vs, v)), 7);
         }
         let obs = RawObs { shape: vec![16, 16, 3], uint8: frame.clone(), float: vec![] };
-        let got = rt.block_on(engine.call(|reply| Command::Act { items: vec![(id, obs)], reply })).unwrap();
+        let got = engine.act(id, obs).unwrap();
         let o = as_tensor(frame);
         let want = tch::no_grad(|| {
             reference.act(&ActInput {
@@ -100,11 +141,9 @@ fn prepared_steps_match_the_full_acting_pass_across_new_weights() {
         }
         assert_eq!(got[0].version, if t < 3 { 0 } else { 7 });
         (state, prev_input, prev_action, prev_obs) = (want.state, want.input, want.action, o);
-        let step = TransitionIn { session: id, reward: 0.0, terminated: false, truncated: false, final_obs: None };
-        rt.block_on(engine.call(|reply| Command::Observe { items: vec![step], reply })).unwrap();
+        engine.observe(id).unwrap();
     }
-    drop(engine);
-    thread.join().unwrap();
+    engine.stop();
 }
 
 /// A model that produces a non-finite action fails the call with INTERNAL, naming the
@@ -112,24 +151,14 @@ fn prepared_steps_match_the_full_acting_pass_across_new_weights() {
 #[test]
 fn a_non_finite_action_fails_its_call_and_stores_nothing() {
     let _rng = crate::torch_rng_lock();
-    let cfg = Config::preset("tiny").unwrap();
-    let spec =
-        EnvSpec { obs: ObsSpec::Vector { dim: 3 }, action: ActionSpace::Box { low: vec![-1.0], high: vec![1.0] } };
+    let (cfg, spec) = (Config::preset("tiny").unwrap(), vector_spec());
     let (publication, store) = (Arc::new(Publication::default()), store());
     let (trainer, requests) = TrainerHandle::detached();
-    let (engine, thread) = Engine::<Dreamer>::spawn(cfg.clone(), store.clone(), publication.clone(), trainer, None);
-    let rt = tokio::runtime::Builder::new_current_thread().build().unwrap();
-    let open = |eval| rt.block_on(engine.call(|reply| Command::Open { spec: spec.clone(), eval, peer: None, reply }));
-    let (id, _) = open(false).unwrap();
-    let (other, _) = open(false).unwrap();
-    let obs = || RawObs { shape: vec![3], uint8: vec![], float: vec![0.1, 0.2, 0.3] };
-    let act = |id| rt.block_on(engine.call(|reply| Command::Act { items: vec![(id, obs())], reply }));
-    let observe = |id| {
-        let step = TransitionIn { session: id, reward: 1.0, terminated: false, truncated: false, final_obs: None };
-        rt.block_on(engine.call(|reply| Command::Observe { items: vec![step], reply }))
-    };
+    let engine = Running::spawn::<Dreamer>(&cfg, store.clone(), &publication, trainer);
+    let (id, other) = (engine.open(&spec, false), engine.open(&spec, false));
+    let act = |id| engine.act(id, RawObs { shape: vec![3], uint8: vec![], float: vec![0.1, 0.2, 0.3] });
     act(id).unwrap();
-    observe(id).unwrap();
+    engine.observe(id).unwrap();
     // Weights of NaN, as a blown-up trainer would publish them.
     let Ok(Request::Start { weights, .. }) = requests.recv() else { panic!("no Start") };
     let (vs, _) = model::build(&cfg.model, &spec, Device::Cpu);
@@ -151,9 +180,8 @@ fn a_non_finite_action_fails_its_call_and_stores_nothing() {
     // the one step taken before is the only one counted.
     assert!(matches!(act(id).unwrap_err(), Error::Internal(_)));
     assert_eq!(Stats::get(&store.stats.steps_ingested), 1);
-    assert!(matches!(observe(id).unwrap_err(), Error::FailedPrecondition(_)));
-    drop(engine);
-    thread.join().unwrap();
+    assert!(matches!(engine.observe(id).unwrap_err(), Error::FailedPrecondition(_)));
+    engine.stop();
 }
 
 /// Predict on its thread answers with the weights acting has (a new version is handed
@@ -162,14 +190,11 @@ fn a_non_finite_action_fails_its_call_and_stores_nothing() {
 #[test]
 fn predict_uses_the_acting_weights_and_does_not_reseed_the_rng() {
     let _rng = crate::torch_rng_lock();
-    let cfg = Config::preset("tiny").unwrap();
-    let spec =
-        EnvSpec { obs: ObsSpec::Vector { dim: 3 }, action: ActionSpace::Box { low: vec![-1.0], high: vec![1.0] } };
+    let (cfg, spec) = (Config::preset("tiny").unwrap(), vector_spec());
     let publication = Arc::new(Publication::default());
     let (trainer, requests) = TrainerHandle::detached();
-    let (engine, thread) = Engine::<Dreamer>::spawn(cfg.clone(), store(), publication.clone(), trainer, None);
-    let rt = tokio::runtime::Builder::new_current_thread().build().unwrap();
-    rt.block_on(engine.call(|reply| Command::Open { spec: spec.clone(), eval: true, peer: None, reply })).unwrap();
+    let engine = Running::spawn::<Dreamer>(&cfg, store(), &publication, trainer);
+    engine.open(&spec, true);
     let Ok(Request::Start { weights, .. }) = requests.recv() else { panic!("no Start") };
     let obs = |x: f32| RawObs { shape: vec![3], uint8: vec![], float: vec![x, 0.2, -0.3] };
     let request = || PredictIn {
@@ -177,7 +202,7 @@ fn predict_uses_the_acting_weights_and_does_not_reseed_the_rng() {
         taken: (0..5).map(|_| Taken { action: vec![0.3], residual: vec![0.1] }).collect(),
         context: 2,
     };
-    let predict = || rt.block_on(engine.call(|reply| Command::Predict { request: request(), reply })).unwrap();
+    let predict = || engine.call(|reply| Command::Predict { request: request(), reply }).unwrap();
 
     // What a reseeded RNG would draw after a build of this policy.
     let reseeded = {
@@ -203,8 +228,7 @@ fn predict_uses_the_acting_weights_and_does_not_reseed_the_rng() {
     assert_eq!((again.version, newer.version), (1, 1));
     assert_ne!(first.errors, again.errors);
     assert_eq!(again.errors, newer.errors);
-    drop(engine);
-    thread.join().unwrap();
+    engine.stop();
 }
 
 /// The world model's policy, failing as libtorch fails (a panic in tch) where a test asks:
@@ -270,41 +294,30 @@ impl Policy for Fragile {
 #[test]
 fn a_panic_while_acting_fails_those_calls_and_acting_goes_on() {
     let _rng = crate::torch_rng_lock();
-    let cfg = Config::preset("tiny").unwrap();
-    let spec =
-        EnvSpec { obs: ObsSpec::Vector { dim: 3 }, action: ActionSpace::Box { low: vec![-1.0], high: vec![1.0] } };
+    let (cfg, spec) = (Config::preset("tiny").unwrap(), vector_spec());
     let (publication, store) = (Arc::new(Publication::default()), store());
     let (trainer, requests) = TrainerHandle::detached();
-    let (engine, thread) =
-        Engine::<FragileAgent>::spawn(cfg.clone(), store.clone(), publication.clone(), trainer, None);
-    let rt = tokio::runtime::Builder::new_current_thread().build().unwrap();
-    let open =
-        || rt.block_on(engine.call(|reply| Command::Open { spec: spec.clone(), eval: false, peer: None, reply }));
-    let (id, _) = open().unwrap();
-    let (other, _) = open().unwrap();
+    let engine = Running::spawn::<FragileAgent>(&cfg, store.clone(), &publication, trainer);
+    let (id, other) = (engine.open(&spec, false), engine.open(&spec, false));
     let obs = |x: f32| RawObs { shape: vec![3], uint8: vec![], float: vec![x, 0.2, 0.3] };
-    let act = |id, x| rt.block_on(engine.call(|reply| Command::Act { items: vec![(id, obs(x))], reply }));
-    let observe = |id| {
-        let step = TransitionIn { session: id, reward: 1.0, terminated: false, truncated: false, final_obs: None };
-        rt.block_on(engine.call(|reply| Command::Observe { items: vec![step], reply }))
-    };
+    let act = |id, x| engine.act(id, obs(x));
 
     let err = act(id, FAIL_ON as f32).unwrap_err();
     assert!(matches!(&err, Error::Internal(m) if m.contains("a test's failing forward pass")), "{err:?}");
     // Nothing moved: the session may act again (not "Observe first"), the other acts.
     act(id, 0.1).unwrap();
-    observe(id).unwrap();
+    engine.observe(id).unwrap();
     act(other, 0.1).unwrap();
-    observe(other).unwrap();
+    engine.observe(other).unwrap();
     assert_eq!(Stats::get(&store.stats.steps_ingested), 2);
 
     // A failed prepare costs only its head start: the next step is computed whole.
     PREPARE_FAILS.store(true, std::sync::atomic::Ordering::SeqCst);
     act(id, 0.2).unwrap();
     PREPARE_FAILS.store(false, std::sync::atomic::Ordering::SeqCst);
-    observe(id).unwrap();
+    engine.observe(id).unwrap();
     act(id, 0.3).unwrap();
-    observe(id).unwrap();
+    engine.observe(id).unwrap();
 
     // A panic outside the forward pass (here taking new weights) fails the command it
     // came with; the thread serves the next with the weights it had.
@@ -317,7 +330,7 @@ fn a_panic_while_acting_fails_those_calls_and_acting_goes_on() {
     assert!(matches!(&err, Error::Internal(m) if m.contains("acting thread failed")), "{err:?}");
     let got = act(other, 0.4).unwrap();
     assert_eq!(got[0].version, 0);
-    observe(other).unwrap();
+    engine.observe(other).unwrap();
     assert_eq!(Stats::get(&store.stats.steps_ingested), 5);
 
     // The predict thread, likewise: that request fails, the next is answered.
@@ -327,11 +340,10 @@ fn a_panic_while_acting_fails_those_calls_and_acting_goes_on() {
             taken: (0..3).map(|_| Taken { action: vec![0.3], residual: vec![0.1] }).collect(),
             context: 2,
         };
-        rt.block_on(engine.call(|reply| Command::Predict { request, reply }))
+        engine.call(|reply| Command::Predict { request, reply })
     };
     let err = predict(FAIL_ON as f32).unwrap_err();
     assert!(matches!(&err, Error::Internal(m) if m.contains("a test's failing prediction")), "{err:?}");
     assert_eq!(predict(0.1).unwrap().errors.len(), 4);
-    drop(engine);
-    thread.join().unwrap();
+    engine.stop();
 }
