@@ -7,8 +7,9 @@
 #   docker-less-scripts/keep-results.sh --restore NAME  the finished runs kept -> runs/NAME
 #
 # Kept per run folder: run.json, config.toml, metrics.jsonl, summary.json (a finished
-# run's). Restored: only finished runs, and only where runs/NAME lacks the folder: an
-# unfinished run has no checkpoint in the results, so the sweep must run it from zero.
+# run's). An unfinished run never replaces a finished one kept. Restored: only finished
+# runs, and only where runs/NAME lacks the folder: an unfinished run has no checkpoint in
+# the results, so the sweep must run it from zero.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -30,6 +31,11 @@ while IFS= read -r -d '' spec; do
     rel="${run#"$src"/}"
     if (( restore )); then
         [[ -f "$run/summary.json" && ! -e "$dst/$rel" ]] || continue
+    elif [[ ! -f "$run/summary.json" && -f "$dst/$rel/summary.json" ]]; then
+        # A run being done again (its folder removed, the sweep called again) does not
+        # overwrite the finished one kept, until it has finished too.
+        echo "keep-results: $rel is unfinished; keeping the finished run in $dst" >&2
+        continue
     fi
     mkdir -p "$dst/$rel"
     for f in run.json config.toml metrics.jsonl summary.json; do

@@ -1,0 +1,47 @@
+"""docker-less-scripts/keep-results.sh: a sweep's small files kept in results/, and back."""
+import pathlib
+import shutil
+import subprocess
+
+SCRIPT = pathlib.Path(__file__).resolve().parent.parent / "docker-less-scripts" / "keep-results.sh"
+
+
+def _run_folder(folder: pathlib.Path, metrics: str, finished: bool) -> None:
+    folder.mkdir(parents=True)
+    (folder / "run.json").write_text("{}")
+    (folder / "metrics.jsonl").write_text(metrics)
+    (folder / "ckpt").mkdir()
+    (folder / "ckpt" / "weights.ot").write_text("big")
+    if finished:
+        (folder / "summary.json").write_text("{}")
+
+
+def test_keeps_small_files_never_replaces_a_finished_run_and_restores_finished_ones(tmp_path):
+    scripts = tmp_path / "docker-less-scripts"
+    scripts.mkdir()
+    shutil.copy(SCRIPT, scripts)
+
+    def keep(*args):
+        return subprocess.run(["bash", str(scripts / "keep-results.sh"), *args], check=True, capture_output=True,
+                              text=True)
+
+    runs, results = tmp_path / "runs" / "x", scripts / "results" / "x"
+    _run_folder(runs / "env" / "full" / "seed0", "done\n", finished=True)
+    _run_folder(runs / "env" / "full" / "seed1", "half\n", finished=False)
+    keep("x")
+    assert sorted(p.name for p in (results / "env" / "full" / "seed0").iterdir()) == [
+        "metrics.jsonl", "run.json", "summary.json"]
+    assert (results / "env" / "full" / "seed1" / "metrics.jsonl").read_text() == "half\n"
+
+    # seed0 is being done again: its new, unfinished folder does not replace the finished one kept.
+    shutil.rmtree(runs / "env" / "full" / "seed0")
+    _run_folder(runs / "env" / "full" / "seed0", "again\n", finished=False)
+    out = keep("x")
+    assert "seed0 is unfinished; keeping the finished run" in out.stderr
+    assert (results / "env" / "full" / "seed0" / "metrics.jsonl").read_text() == "done\n"
+
+    # Restored: finished runs only, where runs/ lacks them.
+    shutil.rmtree(tmp_path / "runs")
+    keep("--restore", "x")
+    assert (runs / "env" / "full" / "seed0" / "summary.json").exists()
+    assert not (runs / "env" / "full" / "seed1").exists()
