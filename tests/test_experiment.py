@@ -32,7 +32,10 @@ def test_sweep_writes_run_folders_resumes_and_reports(tmp_path, capsys):
     for path in summaries:
         folder = path.parent
         variant = folder.parent.name
-        assert tomllib.loads((folder / "config.toml").read_text())["model"]["variant"] == variant
+        config = tomllib.loads((folder / "config.toml").read_text())
+        assert config["model"]["variant"] == variant
+        # Longer than the runner ever waits for the trainer with its session open.
+        assert config["act"]["session_idle_s"] > experiment.TRAINER_WAIT_S
         rows = [json.loads(line) for line in (folder / "metrics.jsonl").read_text().splitlines()]
         evals = [r for r in rows if r["type"] == "eval"]
         assert [e["agent_steps"] for e in evals] == [0, 125, 250]

@@ -102,7 +102,11 @@ def evaluate(client: AgentClient, env, episodes: int, seed: int) -> list[dict]:
     return records
 
 
-def wait_for_trainer(client: AgentClient, timeout: float = 600.0) -> float:
+# How long a training env waits at most at an episode's end for the trainer to catch up.
+TRAINER_WAIT_S = 600.0
+
+
+def wait_for_trainer(client: AgentClient, timeout: float = TRAINER_WAIT_S) -> float:
     """Blocks while the server's limiter says the trainer is behind; returns seconds waited."""
     start = time.monotonic()
     while time.monotonic() - start < timeout and client.status().trainer_behind:
@@ -212,7 +216,9 @@ def _run(spec: RunSpec, folder: pathlib.Path, progress, bar: bool, kept: list[di
     eval_env = make_env(spec.env, **spec.env_args)
     repeat = getattr(env, "action_repeat", 1)
     args = ["--seed", str(spec.seed), "--agent", spec.agent, "--variant", spec.variant,
-            "--checkpoint-dir", str(folder / "ckpt"), "--logdir", str(folder / "tb")]
+            "--checkpoint-dir", str(folder / "ckpt"), "--logdir", str(folder / "tb"),
+            # The runner's own session waits for the trainer: the server must not reclaim it meanwhile.
+            "--set", f"act.session_idle_s={int(3 * TRAINER_WAIT_S)}"]
     for s in spec.overrides:
         args += ["--set", s]
     with LocalServer(preset=spec.preset, args=tuple(args), log_path=folder / "server.log") as server, \
