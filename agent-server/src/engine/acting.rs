@@ -100,11 +100,9 @@ impl<A: Agent> Engine<A> {
             let _ = reply.send(Ok(self.apply(items, choices)));
         }
         let acting = self.acting.as_ref().expect("checked");
-        // A prepared step is only a head start: one that failed is computed at the next Act.
-        let memories = self.sessions.memories(&acted);
-        if let Err(panic) = panic::catch_unwind(AssertUnwindSafe(|| acting.policy.prepare(memories))) {
-            tracing::error!("preparing the next steps failed: {}", crate::error::panic_message(&*panic));
-        }
+        // A prepared step is only a head start: one that failed (its panic is caught by the
+        // thread's loop, the replies are out) is computed whole at the next Act.
+        acting.policy.prepare(self.sessions.memories(&acted));
     }
 
     /// Everything about an `Act` that can be wrong, checked before any state changes.
