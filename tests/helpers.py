@@ -1,6 +1,7 @@
 """Shared by the end-to-end tests: play episodes against the server, check what comes back."""
 import pathlib
 import time
+import tomllib
 
 import numpy as np
 from gymnasium.wrappers import TimeLimit
@@ -39,6 +40,12 @@ def running(pid):
         return pathlib.Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
     except OSError:  # gone (a read racing its exit can also say ESRCH)
         return False
+
+
+def latest_checkpoint(ckpt):
+    """The name of the checkpoint folder ``ckpt/latest`` points to, and its state.toml."""
+    name = (ckpt / "latest").read_text().strip()
+    return name, tomllib.loads((ckpt / name / "state.toml").read_text())
 
 
 def wait_for_gradient_steps(client, n, timeout=60.0):

@@ -14,7 +14,7 @@ import pytest
 from gymnasium import spaces
 
 import reswm_envs
-from helpers import run_episode, running, wait_for_gradient_steps
+from helpers import latest_checkpoint, run_episode, running, wait_for_gradient_steps
 from reswm_client import AgentClient
 from reswm_client._proto import agent_pb2 as pb
 from reswm_client.server import wait_until_free
@@ -113,9 +113,7 @@ def test_a_checkpoint_of_another_model_is_refused_at_start(server_factory, tmp_p
 
 
 def _latest_meta(ckpt):
-    import tomllib
-    name = (ckpt / "latest").read_text().strip()
-    state = tomllib.loads((ckpt / name / "state.toml").read_text())
+    name, state = latest_checkpoint(ckpt)
     assert {"weights", "optim_model", "return_norm", "sampler", "counters"} <= state.keys()
     return name, state["counters"]
 

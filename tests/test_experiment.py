@@ -13,7 +13,7 @@ import tomllib
 
 import pytest
 
-from helpers import running
+from helpers import latest_checkpoint, running
 from reswm_client import experiment, plots
 
 
@@ -148,8 +148,7 @@ def test_a_killed_run_resumes_where_its_server_left_off(tmp_path, killed):
 def _checkpointed(folder):
     """Env steps the run's latest checkpoint counts (0 before its first)."""
     try:
-        name = (folder / "ckpt" / "latest").read_text().strip()
-        state = tomllib.loads((folder / "ckpt" / name / "state.toml").read_text())
+        _, state = latest_checkpoint(folder / "ckpt")
     except (OSError, ValueError):
         return 0
     return state["counters"]["steps_ingested"]
