@@ -17,6 +17,7 @@ pub mod server;
 pub mod service;
 pub mod spec;
 pub mod stats;
+pub mod torch_threads;
 
 /// Generated from proto/reswm/v1/agent.proto.
 pub mod pb {

@@ -148,7 +148,7 @@ impl<A: Agent> Engine<A> {
         let thread = std::thread::Builder::new()
             .name("acting".into())
             .spawn(move || {
-                tch::set_num_threads(cfg.act.threads);
+                crate::torch_threads::set_for_this_thread(cfg.act.threads);
                 let mut engine = Engine::<A>::new(cfg, store, publication, trainer);
                 if let Some((spec, weights)) = resumed {
                     engine.install(&spec, Some(&weights));

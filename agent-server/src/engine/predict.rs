@@ -61,7 +61,7 @@ impl Predictor {
         std::thread::Builder::new()
             .name("predict".into())
             .spawn(move || {
-                tch::set_num_threads(cfg.act.threads);
+                crate::torch_threads::set_for_this_thread(cfg.act.threads);
                 let mut model: Option<A::Policy> = None;
                 for job in rx {
                     let Job { spec, version, weights, request, reply } = job;

@@ -243,7 +243,7 @@ impl Shared {
 }
 
 fn run<A: Agent>(sh: &Shared, resumed: Option<Run<A::Learner>>, rx: Receiver<Request>) -> anyhow::Result<()> {
-    tch::set_num_threads(sh.cfg.train.threads);
+    crate::torch_threads::set_for_this_thread(sh.cfg.train.threads);
     let mut run = resumed;
     let t = &sh.cfg.train;
     let sampling = <A::Learner as Learner>::sampling(&sh.cfg);
