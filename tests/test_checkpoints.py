@@ -17,7 +17,7 @@ import reswm_envs
 from helpers import latest_checkpoint, run_episode, running, wait_for_gradient_steps
 from reswm_client import AgentClient
 from reswm_client._proto import agent_pb2 as pb
-from reswm_client.server import wait_until_free
+from reswm_client.server import default_binary, wait_until_free
 
 # What every checkpoint folder holds: the learner's components, the trainer's, and what
 # the checkpoint is of.
@@ -331,3 +331,18 @@ def test_a_server_shuts_down_when_the_process_that_started_it_is_killed(server_f
     again = server_factory(args=["--checkpoint-dir", str(ckpt), *FROZEN])
     with AgentClient(again.address) as c:
         assert c.status().gradient_steps == final_steps
+
+
+def test_a_server_whose_supervisor_died_before_it_started_shuts_down(tmp_path):
+    """A runner killed while its server is still loading: the server is handed to init before
+    it reads its parent, so only the pid the runner passed (--parent-pid) tells it the
+    runner is gone. It shuts down at once, as at SIGTERM."""
+    gone = subprocess.Popen(["true"])
+    gone.wait()
+    ckpt = tmp_path / "ckpt"
+    server = subprocess.run([str(default_binary()), "--addr", "127.0.0.1:0", "--preset", "tiny",
+                             "--checkpoint-dir", str(ckpt), "--parent-pid", str(gone.pid)],
+                            capture_output=True, text=True, timeout=60)
+    assert server.returncode == 0, server.stderr
+    assert f"(pid {gone.pid}) is gone: shutting down" in server.stderr
+    assert "trainer joined; bye" in server.stderr

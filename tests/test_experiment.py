@@ -56,8 +56,12 @@ def test_sweep_writes_run_folders_resumes_and_reports(tmp_path, capsys):
     assert "2 already done, 0 to go" in capsys.readouterr().out
     assert all(p.stat().st_mtime_ns == t for p, t in stamps.items())
     summaries[0].unlink()
-    assert experiment.main(sweep_args(tmp_path)) == 0
+    # --threads is the machine's, not the run's: the run goes on with it, and run.json does not change.
+    run_json = (summaries[0].parent / "run.json").read_text()
+    assert experiment.main(sweep_args(tmp_path) + ["--threads", "2"]) == 0
     assert summaries[0].exists() and summaries[1].stat().st_mtime_ns == stamps[summaries[1]]
+    assert tomllib.loads((summaries[0].parent / "config.toml").read_text())["train"]["threads"] == 2
+    assert (summaries[0].parent / "run.json").read_text() == run_json
     # One whose ckpt/ is gone too is run again from zero, not gone on with a new model.
     folder = summaries[0].parent
     summaries[0].unlink()
@@ -143,6 +147,48 @@ def test_a_killed_run_resumes_where_its_server_left_off(tmp_path, killed):
     assert "resuming from" in log and "replay log" in log
     assert json.loads((folder / "summary.json").read_text())["final"]["return_mean"] >= 0
     assert not _servers_on(folder), "a server of the killed sweep is still running"
+
+
+def test_a_sweep_stopped_with_sigterm_leaves_no_run_going_on(tmp_path):
+    """SIGTERM to a sweep's own pid (not its group, as `kill PID` does it): its pool workers
+    and their servers go too, rather than going on with their runs unwatched and holding
+    the run folders the next sweep needs."""
+    args = sweep_args(tmp_path) + ["--steps", "20000", "--parallel", "2"]
+    proc = subprocess.Popen([sys.executable, "-m", "reswm_client.experiment", *args], start_new_session=True,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and len(_servers_in_group(proc.pid)) < 2:
+            assert proc.poll() is None, "the sweep ended by itself"
+            time.sleep(0.2)
+        assert len(_servers_in_group(proc.pid)) == 2, "the two runs' servers did not start"
+        os.kill(proc.pid, signal.SIGTERM)
+        proc.wait()
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and _group(proc.pid):
+            time.sleep(0.2)
+        left = [pathlib.Path(f"/proc/{pid}/cmdline").read_bytes()[:120] for pid in _group(proc.pid)]
+        assert not left, f"processes of the stopped sweep go on: {left}"
+    finally:
+        for pid in _group(proc.pid):
+            os.kill(pid, signal.SIGKILL)
+
+
+def _group(pgid):
+    """Running processes of process group ``pgid``."""
+    found = []
+    for stat in pathlib.Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if fields[0] != "Z" and int(fields[2]) == pgid:
+            found.append(int(stat.parent.name))
+    return found
+
+
+def _servers_in_group(pgid):
+    return [pid for pid in _group(pgid) if pathlib.Path(f"/proc/{pid}/exe").resolve().name == "agent-server"]
 
 
 def _checkpointed(folder):

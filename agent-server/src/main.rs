@@ -95,6 +95,12 @@ struct Args {
     #[arg(long)]
     exit_with_parent: bool,
 
+    /// --exit-with-parent for a parent named by its pid, as a supervisor passes its own:
+    /// where that process died before this one read its parent, the bare flag would wait on
+    /// the process it was handed to (init), while this shuts down at once.
+    #[arg(long, value_name = "PID")]
+    parent_pid: Option<u32>,
+
     /// Seconds a start waits for another agent-server to let go of the checkpoint or
     /// replay folder (one still writing its final checkpoint) before it gives up.
     #[arg(long, default_value_t = 30.0)]
@@ -179,28 +185,32 @@ fn run() -> Result<()> {
         // Handlers first: a supervisor may send SIGTERM as soon as it reads "listening on",
         // and a signal that arrives before tokio listens for it would be lost (or kill the
         // process without its final checkpoint).
-        let shutdown = shutdown_signal(args.exit_with_parent)?;
+        let parent = match args.parent_pid {
+            Some(pid) => Some(pid),
+            None if args.exit_with_parent => Some(std::os::unix::process::parent_id()),
+            None => None,
+        };
+        let shutdown = shutdown_signal(parent)?;
         let listener =
             tokio::net::TcpListener::bind(args.addr).await.with_context(|| format!("binding {}", args.addr))?;
         server::run(listener, options, shutdown).await
     })
 }
 
-/// Resolves at SIGTERM or SIGINT (both registered before this returns), and with
-/// `exit_with_parent` when the parent process is gone.
-fn shutdown_signal(exit_with_parent: bool) -> Result<impl std::future::Future<Output = ()>> {
+/// Resolves at SIGTERM or SIGINT (both registered before this returns), and once the
+/// process `parent` is no longer this one's parent.
+fn shutdown_signal(parent: Option<u32>) -> Result<impl std::future::Future<Output = ()>> {
     use tokio::signal::unix::{signal, SignalKind};
     let mut term = signal(SignalKind::terminate()).context("SIGTERM handler")?;
     let mut int = signal(SignalKind::interrupt()).context("SIGINT handler")?;
-    let parent = std::os::unix::process::parent_id();
-    if exit_with_parent && parent == 1 {
+    if parent == Some(1) {
         tracing::warn!("--exit-with-parent: the parent is init already, so there is no exit to wait for");
     }
     Ok(async move {
         let orphaned = async {
-            if !exit_with_parent {
+            let Some(parent) = parent else {
                 return std::future::pending().await;
-            }
+            };
             // Polled, not PR_SET_PDEATHSIG: that fires when the parent's *thread* exits,
             // and a Python runner may start servers from threads that end before it does.
             let mut tick = tokio::time::interval(std::time::Duration::from_millis(500));
@@ -211,7 +221,10 @@ fn shutdown_signal(exit_with_parent: bool) -> Result<impl std::future::Future<Ou
         tokio::select! {
             _ = term.recv() => tracing::info!("SIGTERM"),
             _ = int.recv() => tracing::info!("SIGINT"),
-            _ = orphaned => tracing::warn!("the process that started this server (pid {parent}) is gone: shutting down"),
+            _ = orphaned => tracing::warn!(
+                "the process that started this server (pid {}) is gone: shutting down",
+                parent.unwrap_or_default()
+            ),
         }
     })
 }

@@ -26,8 +26,10 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing as mp
+import os
 import pathlib
 import shutil
+import threading
 import time
 import traceback
 from concurrent.futures import ProcessPoolExecutor
@@ -192,20 +194,24 @@ def _cut(rows: list[dict], ingested: int) -> tuple[list[dict], int]:
     return [r for r in rows if r.get("agent_steps", 0) <= ingested], ingested
 
 
-def run_one(spec: RunSpec, folder: pathlib.Path, progress=print, bar: bool = False) -> dict:
+def run_one(spec: RunSpec, folder: pathlib.Path, progress=print, bar: bool = False,
+            threads: int | None = None) -> dict:
     """Trains and evaluates one agent; writes its folder; returns its summary. A run that
     stopped part-way (preempted, killed) goes on where its server's checkpoint and replay
     log in ``ckpt/`` leave it (``_cut``), and metrics.jsonl goes on; one whose ``ckpt/``
     no longer holds what its metrics say is run again from zero, not mixed with a new model.
-    ``bar``: a progress bar over the run's agent steps (the progress lines print above it)."""
+    ``bar``: a progress bar over the run's agent steps (the progress lines print above it).
+    ``threads``: the trainer's libtorch threads (``train.threads``), a setting of the machine,
+    not of the run: it is not in run.json, so a run may go on with another."""
     try:
-        return _run(spec, folder, progress, bar, _resume_point(spec, folder))
+        return _run(spec, folder, progress, bar, _resume_point(spec, folder), threads)
     except _StateGone as gone:
         progress(f"{spec.variant:>8} seed {spec.seed} | {gone}: starting it again from zero")
-        return _run(spec, folder, progress, bar, None)
+        return _run(spec, folder, progress, bar, None, threads)
 
 
-def _run(spec: RunSpec, folder: pathlib.Path, progress, bar: bool, kept: list[dict] | None) -> dict:
+def _run(spec: RunSpec, folder: pathlib.Path, progress, bar: bool, kept: list[dict] | None,
+         threads: int | None) -> dict:
     if kept is None:
         if folder.exists():
             wait_until_free(folder / "ckpt")
@@ -219,6 +225,8 @@ def _run(spec: RunSpec, folder: pathlib.Path, progress, bar: bool, kept: list[di
             "--checkpoint-dir", str(folder / "ckpt"), "--logdir", str(folder / "tb"),
             # The runner's own session waits for the trainer: the server must not reclaim it meanwhile.
             "--set", f"act.session_idle_s={int(3 * TRAINER_WAIT_S)}"]
+    if threads:
+        args += ["--set", f"train.threads={threads}"]
     for s in spec.overrides:
         args += ["--set", s]
     with LocalServer(preset=spec.preset, args=tuple(args), log_path=folder / "server.log") as server, \
@@ -365,6 +373,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--parallel", type=int, default=1, help="runs side by side (each has its own server)")
     p.add_argument("--envs", type=int, default=1, help="training envs per run, stepped together from one process")
     p.add_argument("--progress", action="store_true", help="a progress bar (runs one after another only)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="each run's trainer threads (train.threads); not part of what a run is, so a run "
+                        "resumes with any. One run with 2 threads beats two side by side on 2 cores (README Speed)")
     args = p.parse_args(argv)
 
     variants = [v.strip() for v in args.variants.split(",")]
@@ -392,11 +403,12 @@ def main(argv: list[str] | None = None) -> int:
           + (f" ({extended} of them go on to --steps {args.steps})" if extended else ""), flush=True)
     if args.parallel <= 1:
         for spec in todo:
-            run_one(spec, spec.folder(root, args.name), progress=_print, bar=args.progress)
+            run_one(spec, spec.folder(root, args.name), progress=_print, bar=args.progress, threads=args.threads)
         return 0
     # Side by side: each run in a process of its own, at most --parallel at a time.
-    with ProcessPoolExecutor(args.parallel, mp_context=mp.get_context("spawn")) as pool:
-        futures = [pool.submit(_run_in_worker, spec, spec.folder(root, args.name)) for spec in todo]
+    with ProcessPoolExecutor(args.parallel, mp_context=mp.get_context("spawn"),
+                             initializer=_exit_with_parent, initargs=(os.getpid(),)) as pool:
+        futures = [pool.submit(_run_in_worker, spec, spec.folder(root, args.name), args.threads) for spec in todo]
         failed = 0
         for spec, future in zip(todo, futures, strict=True):
             try:
@@ -415,9 +427,21 @@ class RunFailed(Exception):
     """A run's error as text: the pool pickles what a worker raises, and a gRPC error holds a lock."""
 
 
-def _run_in_worker(spec: RunSpec, folder: pathlib.Path) -> dict:
+def _exit_with_parent(parent: int) -> None:
+    """A pool worker goes when the sweep does, however it ends: a worker outlives a SIGTERMed
+    parent (or one SIGKILLed) and would go on with its run, holding the run's folder. Its
+    server then sees its own parent gone and shuts down with a checkpoint (--exit-with-parent)."""
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True, name="exit-with-parent").start()
+
+
+def _run_in_worker(spec: RunSpec, folder: pathlib.Path, threads: int | None) -> dict:
     try:
-        return run_one(spec, folder, _print)
+        return run_one(spec, folder, _print, threads=threads)
     except Exception as err:
         _print(f"{spec.variant} seed {spec.seed}:\n{traceback.format_exc()}")
         raise RunFailed(f"{type(err).__name__}: {err}") from None

@@ -43,8 +43,8 @@ def default_binary() -> pathlib.Path:
 
 class LocalServer:
     """An agent-server on a free loopback port (or ``addr``), stopped with SIGTERM, and
-    gone with this process however it ends (``--exit-with-parent``: a SIGKILLed runner
-    leaves no server behind to hold its run folder). ``launcher`` goes before the
+    gone with this process however it ends (``--parent-pid``: a SIGKILLed runner leaves no
+    server behind to hold its run folder, even one killed while its server was starting). ``launcher`` goes before the
     command, for one that execs it (``nsenter``, ``taskset``).
 
         with LocalServer(preset="tiny") as server:
@@ -56,7 +56,8 @@ class LocalServer:
         self.binary = pathlib.Path(binary) if binary else default_binary()
         if not self.binary.exists():
             raise FileNotFoundError(f"{self.binary} does not exist: run docker-less-scripts/setup.sh")
-        self.cmd = [*launcher, str(self.binary), "--addr", addr, "--preset", preset, "--exit-with-parent", *args]
+        self.cmd = [*launcher, str(self.binary), "--addr", addr, "--preset", preset,
+                    "--parent-pid", str(os.getpid()), *args]
         self.log_path = log_path
         self.log: list[str] = []
         self.address: str | None = None
