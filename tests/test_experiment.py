@@ -254,7 +254,7 @@ class DeadServer(Exception):
 def test_a_failed_side_by_side_run_reports_its_own_error(monkeypatch, capsys):
     # A process pool pickles what its worker raises; a gRPC error holds a lock and does not
     # pickle, so before, a run whose server died was reported as "cannot pickle RLock".
-    def run_one(*_):
+    def run_one(*_, **__):
         raise DeadServer()
 
     monkeypatch.setattr(experiment, "run_one", run_one)
@@ -262,7 +262,7 @@ def test_a_failed_side_by_side_run_reports_its_own_error(monkeypatch, capsys):
         pickle.dumps(DeadServer())
     spec = experiment.RunSpec("dmc/cartpole-swingup", {}, "full", 3, "tiny", 10, 5, 1)
     with pytest.raises(experiment.RunFailed) as failed:
-        experiment._run_in_worker(spec, None)
+        experiment._run_in_worker(spec, None, None)
     again = pickle.loads(pickle.dumps(failed.value))
     assert str(again) == "DeadServer: StatusCode.UNAVAILABLE: Socket closed"
     assert "full seed 3:" in capsys.readouterr().out  # with the traceback, from the worker

@@ -430,7 +430,7 @@ class RunFailed(Exception):
 def _exit_with_parent(parent: int) -> None:
     """A pool worker goes when the sweep does, however it ends: a worker outlives a SIGTERMed
     parent (or one SIGKILLed) and would go on with its run, holding the run's folder. Its
-    server then sees its own parent gone and shuts down with a checkpoint (--exit-with-parent)."""
+    server then sees its own parent gone and shuts down with a checkpoint (--parent-pid)."""
     def watch() -> None:
         while os.getppid() == parent:
             time.sleep(0.5)
