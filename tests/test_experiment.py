@@ -145,6 +145,8 @@ def test_a_killed_run_resumes_where_its_server_left_off(tmp_path, killed):
     assert walls == sorted(walls)
     log = (folder / "server.log").read_text()
     assert "resuming from" in log and "replay log" in log
+    if killed == "runner":  # what its server logged after the runner was gone is kept too
+        assert "is gone: shutting down" in log
     assert json.loads((folder / "summary.json").read_text())["final"]["return_mean"] >= 0
     assert not _servers_on(folder), "a server of the killed sweep is still running"
 

@@ -35,6 +35,26 @@ def wait_until_free(folder: pathlib.Path, timeout: float = 60.0) -> None:
                 time.sleep(0.1)
 
 
+def _follow(path: pathlib.Path, offset: int, proc: subprocess.Popen):
+    """The lines written to ``path`` from ``offset`` on, as they come, until ``proc`` has
+    exited and its last ones are read."""
+    with open(path, "rb") as f:
+        f.seek(offset)
+        pending = b""
+        while True:
+            exited = proc.poll() is not None  # before the read: what it wrote before exiting is in it
+            chunk = f.read()
+            *whole, pending = (pending + chunk).split(b"\n")
+            for line in whole:
+                yield line.decode(errors="replace") + "\n"
+            if exited:
+                if pending:
+                    yield pending.decode(errors="replace")
+                return
+            if not chunk:
+                time.sleep(0.02)
+
+
 def default_binary() -> pathlib.Path:
     """``$RESWM_SERVER_BIN``, else the release build of this checkout."""
     env = os.environ.get("RESWM_SERVER_BIN")
@@ -65,24 +85,28 @@ class LocalServer:
         self._drain: threading.Thread | None = None
 
     def start(self, timeout: float = 60.0) -> LocalServer:
-        self.proc = subprocess.Popen(
-            self.cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, bufsize=1
-        )
+        if self.log_path:
+            # The server writes its log file itself, and this process follows it: what the
+            # server logs after this process is gone (its shutdown, the final checkpoint) is
+            # kept, and a log file it cannot write to costs it log lines, not a stalled pipe.
+            with open(self.log_path, "ab") as sink:
+                offset = os.fstat(sink.fileno()).st_size
+                self.proc = subprocess.Popen(self.cmd, stdout=subprocess.DEVNULL, stderr=sink)
+            lines = _follow(self.log_path, offset, self.proc)
+        else:
+            self.proc = subprocess.Popen(
+                self.cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, bufsize=1
+            )
+            lines = self.proc.stderr
         found = threading.Event()
 
         def drain():
-            sink = open(self.log_path, "a") if self.log_path else None
-            for line in self.proc.stderr:
+            for line in lines:
                 self.log.append(line)
-                if sink:
-                    sink.write(line)
-                    sink.flush()
                 m = _LISTENING.search(line)
                 if m and not found.is_set():
                     self.address = m.group(1)
                     found.set()
-            if sink:
-                sink.close()
             found.set()
 
         self._drain = threading.Thread(target=drain, daemon=True)
