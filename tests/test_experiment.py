@@ -86,6 +86,29 @@ def test_sweep_writes_run_folders_resumes_and_reports(tmp_path, capsys):
     assert row.endswith(f"| {full['return_mean']:.1f} | – | – |"), row
 
 
+def test_a_run_closes_every_env_it_makes(tmp_path, monkeypatch):
+    """Including the first attempt of a run whose ckpt/ is gone, which ends in _StateGone."""
+    made, closed = [], []
+
+    def make_env(*args, **kwargs):
+        env = real_make_env(*args, **kwargs)
+        made.append(env)
+        real_close = env.close
+        env.close = lambda: (closed.append(env), real_close())
+        return env
+
+    real_make_env = experiment.make_env
+    monkeypatch.setattr(experiment, "make_env", make_env)
+    args = sweep_args(tmp_path) + ["--variants", "full", "--steps", "125"]
+    assert experiment.main(args) == 0
+    assert len(made) == 2 and closed == made
+    (summary,) = tmp_path.rglob("summary.json")
+    summary.unlink()
+    shutil.rmtree(summary.parent / "ckpt")
+    assert experiment.main(args) == 0
+    assert len(made) == 6 and sorted(map(id, closed)) == sorted(map(id, made))
+
+
 def test_a_sweep_of_a_plug_in_agent_runs_and_reports_it(tmp_path):
     args = ["--name", "p", "--root", str(tmp_path), "--env", "dmc/cartpole-swingup", "--agent", "rad",
             "--env-arg", "action_repeat=8", "--env-arg", "size=(20,20)", "--variants", "absolute,full",

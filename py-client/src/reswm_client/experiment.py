@@ -220,6 +220,15 @@ def _run(spec: RunSpec, folder: pathlib.Path, progress, bar: bool, kept: list[di
         (folder / "run.json").write_text(json.dumps(asdict(spec), indent=2))
     env = make_env(spec.env, **spec.env_args)
     eval_env = make_env(spec.env, **spec.env_args)
+    try:
+        return _train(spec, folder, progress, bar, kept, threads, env, eval_env)
+    finally:  # a sweep makes two per run: renderers and emulators must not pile up
+        env.close()
+        eval_env.close()
+
+
+def _train(spec: RunSpec, folder: pathlib.Path, progress, bar: bool, kept: list[dict] | None,
+           threads: int | None, env, eval_env) -> dict:
     repeat = getattr(env, "action_repeat", 1)
     args = ["--seed", str(spec.seed), "--agent", spec.agent, "--variant", spec.variant,
             "--checkpoint-dir", str(folder / "ckpt"), "--logdir", str(folder / "tb"),
