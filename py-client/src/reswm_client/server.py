@@ -64,8 +64,9 @@ def default_binary() -> pathlib.Path:
 class LocalServer:
     """An agent-server on a free loopback port (or ``addr``), stopped with SIGTERM, and
     gone with this process however it ends (``--parent-pid``: a SIGKILLed runner leaves no
-    server behind to hold its run folder, even one killed while its server was starting). ``launcher`` goes before the
-    command, for one that execs it (``nsenter``, ``taskset``).
+    server behind to hold its run folder, even one killed while its server was starting).
+    ``launcher`` goes before the command, for one that execs it (``nsenter``, ``taskset``):
+    one that forked would be the server's parent, and the server would stop at once.
 
         with LocalServer(preset="tiny") as server:
             client = AgentClient(server.address)
