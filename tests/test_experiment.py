@@ -1,4 +1,5 @@
 """Experiment sweeps end to end: run folders, resume, and the report drawn from them."""
+import contextlib
 import json
 import os
 import pathlib
@@ -196,7 +197,8 @@ def test_a_sweep_stopped_with_sigterm_leaves_no_run_going_on(tmp_path):
         assert not left, f"processes of the stopped sweep go on: {left}"
     finally:
         for pid in _group(proc.pid):
-            os.kill(pid, signal.SIGKILL)
+            with contextlib.suppress(ProcessLookupError):  # gone since the listing
+                os.kill(pid, signal.SIGKILL)
 
 
 def _group(pgid):
