@@ -94,6 +94,8 @@ pub struct SacConfig {
     pub log_std_max: f64,
     /// Weight of the latent transition and reward losses (deepmdp, and ResWM's latent model).
     pub latent_weight: f64,
+    /// How the networks' weights start.
+    pub init: WeightInit,
     /// ResWM parts, unset: from `model.variant`.
     pub residual: Option<bool>,
     pub prev_action_input: Option<bool>,
@@ -126,6 +128,7 @@ impl Default for SacConfig {
             log_std_min: -10.0,
             log_std_max: 2.0,
             latent_weight: 1.0,
+            init: WeightInit::Orthogonal,
             residual: None,
             prev_action_input: None,
             odl: None,
@@ -133,6 +136,18 @@ impl Default for SacConfig {
             latent_model: None,
         }
     }
+}
+
+/// How a plug-in agent's weights start.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum WeightInit {
+    /// SAC-AE's, which RAD and DrQ keep: orthogonal linear weights, delta-orthogonal
+    /// convolutions (an orthogonal centre tap with ReLU's gain √2, zero elsewhere), zero biases.
+    Orthogonal,
+    /// libtorch's defaults (Kaiming-uniform weights, uniform biases); the plug-in runs
+    /// before 2026-12-18 started so.
+    Torch,
 }
 
 /// The ResWM parts a plug-in agent runs with, resolved from its switches and the variant.

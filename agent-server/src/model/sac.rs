@@ -10,11 +10,40 @@
 //!   on the encoder's features (DeepMDP's losses; `u_t` is δa_t with residual actions).
 //!
 //! The actor shares the critic's conv layers but has its own head, and sees their output
-//! detached (SAC-AE: the encoder learns through the critic alone).
+//! detached (SAC-AE: the encoder learns through the critic alone). Weights start as
+//! `sac.init` says (SAC-AE's orthogonal init by default).
 use tch::nn::{self, Module};
 use tch::{Kind, Tensor};
 
-use crate::config::{SacConfig, SacParts};
+use crate::config::{SacConfig, SacParts, WeightInit};
+
+/// A linear layer, its weights started as `cfg.init` says.
+fn linear(vs: nn::Path, input: i64, output: i64, cfg: &SacConfig) -> nn::Linear {
+    let c = match cfg.init {
+        WeightInit::Orthogonal => nn::LinearConfig {
+            ws_init: nn::Init::Orthogonal { gain: 1.0 },
+            bs_init: Some(nn::Init::Const(0.0)),
+            bias: true,
+        },
+        WeightInit::Torch => Default::default(),
+    };
+    nn::linear(vs, input, output, c)
+}
+
+/// A 3x3 convolution; with the orthogonal init, delta-orthogonal (Xiao et al. 2018, as
+/// SAC-AE starts its convolutions): only the centre tap is non-zero, an orthogonal
+/// [out, in] matrix times ReLU's gain, so each layer starts as an orthogonal 1x1 map.
+fn conv3x3(vs: nn::Path, input: i64, output: i64, stride: i64, cfg: &SacConfig) -> nn::Conv2D {
+    let mut c = nn::ConvConfig { stride, ..Default::default() };
+    if cfg.init == WeightInit::Torch {
+        return nn::conv2d(vs, input, output, 3, c);
+    }
+    (c.ws_init, c.bs_init) = (nn::Init::Const(0.0), nn::Init::Const(0.0));
+    let conv = nn::conv2d(vs, input, output, 3, c);
+    let centre = nn::init::init(nn::Init::Orthogonal { gain: 2f64.sqrt() }, &[output, input], conv.ws.device());
+    tch::no_grad(|| conv.ws.narrow(2, 1, 1).narrow(3, 1, 1).copy_(&centre.view([output, input, 1, 1])));
+    conv
+}
 
 #[derive(Debug)]
 pub struct Convs {
@@ -27,8 +56,8 @@ impl Convs {
     fn new(vs: nn::Path, channels: i64, cfg: &SacConfig, dtype: Kind) -> Self {
         let layers = (0..cfg.conv_layers)
             .map(|i| {
-                let c = nn::ConvConfig { stride: if i == 0 { 2 } else { 1 }, ..Default::default() };
-                nn::conv2d(&vs / format!("c{i}"), if i == 0 { channels } else { cfg.filters }, cfg.filters, 3, c)
+                let input = if i == 0 { channels } else { cfg.filters };
+                conv3x3(&vs / format!("c{i}"), input, cfg.filters, if i == 0 { 2 } else { 1 }, cfg)
             })
             .collect();
         Convs { layers, dtype }
@@ -103,7 +132,7 @@ pub struct Head {
 impl Head {
     fn new(vs: nn::Path, input: i64, cfg: &SacConfig) -> Self {
         Head {
-            fc: nn::linear(&vs / "fc", input, cfg.feature_dim, Default::default()),
+            fc: linear(&vs / "fc", input, cfg.feature_dim, cfg),
             ln: nn::layer_norm(&vs / "ln", vec![cfg.feature_dim], Default::default()),
         }
     }
@@ -125,16 +154,9 @@ pub struct Mlp {
 impl Mlp {
     fn new(vs: nn::Path, input: i64, cfg: &SacConfig, output: i64) -> Self {
         let layers = (0..cfg.hidden_layers)
-            .map(|i| {
-                nn::linear(
-                    &vs / format!("l{i}"),
-                    if i == 0 { input } else { cfg.hidden },
-                    cfg.hidden,
-                    Default::default(),
-                )
-            })
+            .map(|i| linear(&vs / format!("l{i}"), if i == 0 { input } else { cfg.hidden }, cfg.hidden, cfg))
             .collect();
-        Mlp { layers, out: nn::linear(&vs / "out", cfg.hidden, output, Default::default()) }
+        Mlp { layers, out: linear(&vs / "out", cfg.hidden, output, cfg) }
     }
 }
 
@@ -313,6 +335,53 @@ mod tests {
             assert_eq!(out.size(), vec![2, 4 * s * s], "side {side}");
         }
         assert_eq!(conv_side(84, 4), 35);
+    }
+
+    #[test]
+    fn the_orthogonal_init_is_sac_aes_and_torch_keeps_libtorchs() {
+        let _rng = crate::torch_rng_lock();
+        let init = |init| {
+            let cfg = SacConfig { filters: 8, hidden: 16, feature_dim: 6, init, ..Default::default() };
+            let vs = nn::VarStore::new(Device::Cpu);
+            let parts = SacParts {
+                residual: false,
+                prev_action_input: false,
+                odl: false,
+                residual_reg: false,
+                latent_model: false,
+                augment: false,
+            };
+            let _nets = SacNets::new(&vs, 3, 2, &cfg, parts, Kind::Float);
+            vs.variables()
+        };
+        let close = |a: &Tensor, b: &Tensor| (a - b).abs().max().double_value(&[]) < 1e-5;
+        let vars = init(WeightInit::Orthogonal);
+        // The first conv: [8, 9, 3, 3]; its centre [8, 9] has orthogonal rows of norm √2.
+        let w = &vars["critic.enc.f.c0.weight"];
+        let centre = w.select(3, 1).select(2, 1);
+        assert!(close(&centre.mm(&centre.tr()), &(Tensor::eye(8, (Kind::Float, Device::Cpu)) * 2.0)));
+        let rest = w.copy();
+        let _ = rest.narrow(2, 1, 1).narrow(3, 1, 1).fill_(0.0);
+        assert_eq!(rest.abs().max().double_value(&[]), 0.0, "off-centre taps");
+        let w = &vars["critic.enc.f.c1.weight"].select(3, 1).select(2, 1);
+        assert!(close(&w.tr().mm(w), &(Tensor::eye(8, (Kind::Float, Device::Cpu)) * 2.0)));
+        // Linear weights: orthonormal rows or columns, whichever are fewer.
+        for (name, rows_fewer) in [("critic.q1.l0.weight", false), ("actor.mlp.out.weight", true)] {
+            let w = &vars[name];
+            let g = if rows_fewer { w.mm(&w.tr()) } else { w.tr().mm(w) };
+            assert!(close(&g, &Tensor::eye(g.size()[0], (Kind::Float, Device::Cpu))), "{name}");
+        }
+        for (name, t) in &vars {
+            if name.ends_with(".bias") {
+                assert_eq!(t.abs().max().double_value(&[]), 0.0, "{name}");
+            }
+        }
+        assert_eq!(vars["critic.enc.head.ln.weight"].min().double_value(&[]), 1.0, "LayerNorm gains stay 1");
+
+        let vars = init(WeightInit::Torch);
+        let w = &vars["critic.enc.f.c0.weight"];
+        assert!(w.select(3, 0).abs().min().double_value(&[]) > 0.0, "libtorch's init fills every tap");
+        assert!(vars["critic.q1.l0.bias"].abs().max().double_value(&[]) > 0.0);
     }
 
     #[test]
