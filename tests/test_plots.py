@@ -81,3 +81,15 @@ def test_the_ablation_order_is_ranked_by_final_return_and_checked_against_the_pa
     # than its lead over V4 (170.0 ± 3.3); V4's lead over V2 (102.5 ± 4.2) is more than either spread.
     assert by_late.startswith("V1 absolute 430.0 (2) ≈ V4 full (ResWM) 170.0 (2) > V2 no-odl 102.5 (2)")
     assert paper_late == "no"
+
+
+def test_the_budget_table_gives_the_seeds_mean_and_each_seed(tmp_path):
+    write_run(tmp_path, "dmc/cartpole-swingup", "full", 1, [(0, 10.0), (40_000, 300.0), (100_000, 500.0)])
+    write_run(tmp_path, "dmc/cartpole-swingup", "full", 0, [(0, 10.0), (50_000, 100.0), (90_000, 200.0)])
+    assert plots.main([str(tmp_path), "--budgets", "50000,100000"]) == 0
+    section = (tmp_path / "report" / "table.md").read_text().split("### Evaluation return at fixed budgets")[1]
+    rows = [line for line in section.split("###")[0].splitlines() if line.startswith("| ")][1:]
+    # The last evaluation at or before each budget; seed 0 never got to 100K.
+    assert rows == ["| dmc/cartpole-swingup | V4 full (ResWM) | 2 | 200.0 ± 100.0 | 500.0 (1) | – |",
+                    "| | V4 full (ResWM), seed 0 | 1 | 100.0 | – | |",
+                    "| | V4 full (ResWM), seed 1 | 1 | 300.0 | 500.0 | |"]

@@ -169,20 +169,27 @@ def traces(env: str, by_variant: dict, path: pathlib.Path) -> None:
 
 
 def budget_table(runs: dict, budgets: list[int]) -> list[str]:
+    """Per task and variant, the seeds' mean ± std at each budget, then each seed's own row."""
     lines = ["### Evaluation return at fixed budgets (the last evaluation at or before each; mean ± std over "
-             "seeds, – where no run got there)", "",
+             "seeds, then each seed; – where no run got there)", "",
              "| task | agent | seeds | " + " | ".join(f"{b // 1000}K" for b in budgets) + " | paper, 100K |",
              "|---|---|---:|" + "---:|" * (len(budgets) + 1)]
+
+    def cells(seeds: list) -> str:
+        out = []
+        for b in budgets:
+            values = [x for x in (at_budget(r, b) for r in seeds) if x is not None]
+            out.append(_stat(values) + (f" ({len(values)})" if len(values) < len(seeds) else "") if values else "–")
+        return " | ".join(out)
+
     for e in sorted(runs):
         paper = dict(zip(PAPER_COLUMNS, PAPER_100K.get(e.split(" ")[0], ()), strict=False))
         for v in _variants(runs[e]):
-            cells = []
-            for b in budgets:
-                values = [x for x in (at_budget(r, b) for r in runs[e][v]) if x is not None]
-                cells.append(_stat(values) + (f" ({len(values)})" if len(values) < len(runs[e][v]) else "")
-                             if values else "–")
-            lines.append(f"| {e} | {ORDER.get(v, v)} | {len(runs[e][v])} | " + " | ".join(cells)
-                         + f" | {paper.get(v, '–')} |")
+            seeds = runs[e][v]
+            lines.append(f"| {e} | {ORDER.get(v, v)} | {len(seeds)} | {cells(seeds)} | {paper.get(v, '–')} |")
+            if len(seeds) > 1:
+                for r in sorted(seeds, key=lambda r: r["spec"].get("seed", 0)):
+                    lines.append(f"| | {ORDER.get(v, v)}, seed {r['spec'].get('seed', '?')} | 1 | {cells([r])} | |")
     return lines + [""]
 
 
