@@ -94,7 +94,9 @@ pub struct SacConfig {
     pub log_std_max: f64,
     /// Weight of the latent transition and reward losses (deepmdp, and ResWM's latent model).
     pub latent_weight: f64,
-    /// How the networks' weights start.
+    /// How the networks' weights start. A config that does not say (a checkpoint or run
+    /// folder from before this setting) started from libtorch's defaults.
+    #[serde(default = "WeightInit::before_it_was_a_setting")]
     pub init: WeightInit,
     /// ResWM parts, unset: from `model.variant`.
     pub residual: Option<bool>,
@@ -148,6 +150,12 @@ pub enum WeightInit {
     /// libtorch's defaults (Kaiming-uniform weights, uniform biases); the plug-in runs
     /// before 2026-12-18 started so.
     Torch,
+}
+
+impl WeightInit {
+    fn before_it_was_a_setting() -> Self {
+        WeightInit::Torch
+    }
 }
 
 /// The ResWM parts a plug-in agent runs with, resolved from its switches and the variant.
@@ -656,6 +664,19 @@ mod tests {
         let cfg = Config::load("tiny", None, &["model.variant=no-odl".into()]).unwrap();
         assert_eq!(cfg.model.variant, Variant::NoOdl);
         assert!(Config::load("tiny", None, &["model.variant=half".into()]).is_err());
+    }
+
+    #[test]
+    fn a_config_from_before_sac_init_reads_as_the_torch_init_it_ran_with() {
+        let cfg = Config::preset("cpu").unwrap();
+        assert_eq!(cfg.sac.init, WeightInit::Orthogonal);
+        let text = cfg.to_toml();
+        let old: String = text.lines().filter(|l| !l.starts_with("init =")).map(|l| format!("{l}\n")).collect();
+        assert_eq!(old.lines().count() + 1, text.lines().count(), "one init line, in [sac]");
+        let old: Config = toml::from_str(&old).unwrap();
+        assert_eq!(old.sac, SacConfig { init: WeightInit::Torch, ..cfg.sac.clone() });
+        let set = Config::load("cpu", None, &["sac.init=torch".into()]).unwrap();
+        assert_eq!(set.sac, old.sac);
     }
 
     #[test]
