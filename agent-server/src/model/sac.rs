@@ -343,15 +343,7 @@ mod tests {
         let init = |init| {
             let cfg = SacConfig { filters: 8, hidden: 16, feature_dim: 6, init, ..Default::default() };
             let vs = nn::VarStore::new(Device::Cpu);
-            let parts = SacParts {
-                residual: false,
-                prev_action_input: false,
-                odl: false,
-                residual_reg: false,
-                latent_model: false,
-                augment: false,
-            };
-            let _nets = SacNets::new(&vs, 3, 2, &cfg, parts, Kind::Float);
+            let _nets = SacNets::new(&vs, 3, 2, &cfg, Config::preset("tiny").unwrap().sac_parts(), Kind::Float);
             vs.variables()
         };
         let close = |a: &Tensor, b: &Tensor| (a - b).abs().max().double_value(&[]) < 1e-5;
