@@ -4,7 +4,7 @@
 # run from the repository root. A sweep skips its finished runs and resumes unfinished ones
 # from their checkpoints, so the same queue started again after a stop goes on where it was:
 #
-#   setsid nohup docker-less-scripts/queue.sh [PLAN] > runs/logs/queue.log 2>&1 &
+#   mkdir -p runs/logs; setsid nohup docker-less-scripts/queue.sh [PLAN] > runs/logs/queue.log 2>&1 &
 #   pkill -TERM -f docker-less-scripts/queue.sh      # the sweep checkpoints; the queue stops
 #
 # SIGTERM or SIGINT goes to the command running (a sweep checkpoints its run and exits) and
