@@ -7,7 +7,8 @@
 #   docker-less-scripts/keep-results.sh --restore NAME  the finished runs kept -> runs/NAME
 #
 # Kept per run folder: run.json, config.toml, metrics.jsonl, summary.json (a finished
-# run's). An unfinished run never replaces a finished one kept. Restored: only finished
+# run's). An unfinished run never replaces a finished one kept, nor an unfinished one kept
+# that got further (more lines of metrics). Restored: only finished
 # runs, and only where runs/NAME lacks the folder: an unfinished run has no checkpoint in
 # the results, so the sweep must run it from zero.
 set -euo pipefail
@@ -35,6 +36,11 @@ while IFS= read -r -d '' spec; do
         # A run being done again (its folder removed, the sweep called again) does not
         # overwrite the finished one kept, until it has finished too.
         echo "keep-results: $rel is unfinished; keeping the finished run in $dst" >&2
+        continue
+    elif [[ ! -f "$run/summary.json" && -f "$dst/$rel/metrics.jsonl" && ! -f "$dst/$rel/summary.json" ]] \
+        && (( $(wc -l < "$run/metrics.jsonl") < $(wc -l < "$dst/$rel/metrics.jsonl") )); then
+        # Nor does one started again from zero on a fresh machine replace a kept one that got further.
+        echo "keep-results: $rel is behind the unfinished run kept; keeping that one in $dst" >&2
         continue
     fi
     mkdir -p "$dst/$rel"

@@ -2,7 +2,8 @@
 # The experiments still to run, one at a time, in order: each line of PLAN (default
 # docker-less-scripts/plan.txt; blank lines and # comments skipped) is one sweep command,
 # run from the repository root. A sweep skips its finished runs and resumes unfinished ones
-# from their checkpoints, so the same queue started again after a stop goes on where it was:
+# from their checkpoints, so the same queue started again after a stop goes on where it was;
+# on a fresh machine each sweep's finished runs are restored from results/ before it starts:
 #
 #   mkdir -p runs/logs; setsid nohup docker-less-scripts/queue.sh [PLAN] > runs/logs/queue.log 2>&1 &
 #   pkill -TERM -f docker-less-scripts/queue.sh      # the sweep checkpoints; the queue stops
@@ -30,6 +31,16 @@ trap stop TERM INT
 while IFS= read -r line || [[ -n "$line" ]]; do
     [[ "$line" =~ ^[[:space:]]*(#|$) ]] && continue
     echo "queue: $(date -u +%FT%TZ) $line" >&2
+    # A fresh machine has no runs/: the finished runs kept in results/ go back first, so
+    # the sweep skips them instead of running them again (keep-results.sh).
+    name=""
+    [[ "$line" =~ --name[[:space:]=]+([^[:space:]]+) ]] && name="${BASH_REMATCH[1]}"
+    if [[ -n "$name" && ! "$line" =~ --root && -d "docker-less-scripts/results/$name" ]]; then
+        if ! docker-less-scripts/keep-results.sh --restore "$name" >&2; then
+            echo "queue: could not restore $name; the lines from here are not run" >&2
+            exit 1
+        fi
+    fi
     # exec: the signal reaches the sweep itself, not a shell around it.
     bash -c "exec $line" < /dev/null &
     child=$!

@@ -16,7 +16,7 @@ def _run_folder(folder: pathlib.Path, metrics: str, finished: bool) -> None:
         (folder / "summary.json").write_text("{}")
 
 
-def test_keeps_small_files_never_replaces_a_finished_run_and_restores_finished_ones(tmp_path):
+def test_keeps_small_files_never_replaces_a_finished_or_further_run_and_restores_finished_ones(tmp_path):
     scripts = tmp_path / "docker-less-scripts"
     scripts.mkdir()
     shutil.copy(SCRIPT, scripts)
@@ -27,11 +27,11 @@ def test_keeps_small_files_never_replaces_a_finished_run_and_restores_finished_o
 
     runs, results = tmp_path / "runs" / "x", scripts / "results" / "x"
     _run_folder(runs / "env" / "full" / "seed0", "done\n", finished=True)
-    _run_folder(runs / "env" / "full" / "seed1", "half\n", finished=False)
+    _run_folder(runs / "env" / "full" / "seed1", "half\nway\n", finished=False)
     keep("x")
     assert sorted(p.name for p in (results / "env" / "full" / "seed0").iterdir()) == [
         "metrics.jsonl", "run.json", "summary.json"]
-    assert (results / "env" / "full" / "seed1" / "metrics.jsonl").read_text() == "half\n"
+    assert (results / "env" / "full" / "seed1" / "metrics.jsonl").read_text() == "half\nway\n"
 
     # seed0 is being done again: its new, unfinished folder does not replace the finished one kept.
     shutil.rmtree(runs / "env" / "full" / "seed0")
@@ -39,6 +39,16 @@ def test_keeps_small_files_never_replaces_a_finished_run_and_restores_finished_o
     out = keep("x")
     assert "seed0 is unfinished; keeping the finished run" in out.stderr
     assert (results / "env" / "full" / "seed0" / "metrics.jsonl").read_text() == "done\n"
+
+    # seed1 started again from zero (a fresh machine) does not replace the further run kept, until it passes it.
+    shutil.rmtree(runs / "env" / "full" / "seed1")
+    _run_folder(runs / "env" / "full" / "seed1", "a\n", finished=False)
+    out = keep("x")
+    assert "seed1 is behind the unfinished run kept" in out.stderr
+    assert (results / "env" / "full" / "seed1" / "metrics.jsonl").read_text() == "half\nway\n"
+    (runs / "env" / "full" / "seed1" / "metrics.jsonl").write_text("a\nb\nc\n")
+    keep("x")
+    assert (results / "env" / "full" / "seed1" / "metrics.jsonl").read_text() == "a\nb\nc\n"
 
     # Restored: finished runs only, where runs/ lacks them.
     shutil.rmtree(tmp_path / "runs")

@@ -25,6 +25,7 @@ def _queue(tmp_path: pathlib.Path, plan: str) -> tuple[pathlib.Path, list[str]]:
     scripts = tmp_path / "docker-less-scripts"
     scripts.mkdir()
     shutil.copy(SCRIPT, scripts)
+    shutil.copy(SCRIPT.parent / "keep-results.sh", scripts)
     (scripts / "plan.txt").write_text(plan)
     (tmp_path / "sweep.py").write_text(SWEEP)
     (tmp_path / "log").write_text("")
@@ -58,3 +59,16 @@ def test_a_missing_plan_is_an_error(tmp_path):
     _, cmd = _queue(tmp_path, "")
     done = subprocess.run([*cmd, "nowhere.txt"], cwd=tmp_path, capture_output=True, text=True, timeout=30)
     assert done.returncode == 2 and "no plan nowhere.txt" in done.stderr
+
+
+def test_a_sweep_s_finished_runs_kept_in_results_are_restored_before_its_line_runs(tmp_path):
+    check = "sh -c 'test -f runs/{0}/e/seed0/summary.json && echo {0} restored >> log || echo {0} not >> log'"
+    log, cmd = _queue(tmp_path, f"{check.format('x')} --name x\n{check.format('y')} --name=y --root elsewhere\n")
+    for name in ("x", "y"):
+        kept = tmp_path / "docker-less-scripts" / "results" / name / "e" / "seed0"
+        kept.mkdir(parents=True)
+        for f in ("run.json", "metrics.jsonl", "summary.json"):
+            (kept / f).write_text("{}")
+    subprocess.run(cmd, cwd=tmp_path, check=True, capture_output=True, timeout=30)
+    # A sweep with its own --root is left to its caller.
+    assert log.read_text() == "x restored\ny not\n"
