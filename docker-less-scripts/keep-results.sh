@@ -37,7 +37,8 @@ while IFS= read -r -d '' spec; do
         # overwrite the finished one kept, until it has finished too.
         echo "keep-results: $rel is unfinished; keeping the finished run in $dst" >&2
         continue
-    elif [[ ! -f "$run/summary.json" && -f "$dst/$rel/metrics.jsonl" && ! -f "$dst/$rel/summary.json" ]] \
+    elif [[ ! -f "$run/summary.json" && -f "$run/metrics.jsonl" && -f "$dst/$rel/metrics.jsonl" \
+            && ! -f "$dst/$rel/summary.json" ]] \
         && (( $(wc -l < "$run/metrics.jsonl") < $(wc -l < "$dst/$rel/metrics.jsonl") )); then
         # Nor does one started again from zero on a fresh machine replace a kept one that got further.
         echo "keep-results: $rel is behind the unfinished run kept; keeping that one in $dst" >&2
