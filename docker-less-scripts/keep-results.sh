@@ -32,17 +32,18 @@ while IFS= read -r -d '' spec; do
     rel="${run#"$src"/}"
     if (( restore )); then
         [[ -f "$run/summary.json" && ! -e "$dst/$rel" ]] || continue
-    elif [[ ! -f "$run/summary.json" && -f "$dst/$rel/summary.json" ]]; then
-        # A run being done again (its folder removed, the sweep called again) does not
-        # overwrite the finished one kept, until it has finished too.
-        echo "keep-results: $rel is unfinished; keeping the finished run in $dst" >&2
-        continue
-    elif [[ ! -f "$run/summary.json" && -f "$run/metrics.jsonl" && -f "$dst/$rel/metrics.jsonl" \
-            && ! -f "$dst/$rel/summary.json" ]] \
-        && (( $(wc -l < "$run/metrics.jsonl") < $(wc -l < "$dst/$rel/metrics.jsonl") )); then
-        # Nor does one started again from zero on a fresh machine replace a kept one that got further.
-        echo "keep-results: $rel is behind the unfinished run kept; keeping that one in $dst" >&2
-        continue
+    elif [[ ! -f "$run/summary.json" ]]; then
+        # An unfinished run (one being done again, or begun again from zero on a fresh
+        # machine) does not replace a kept one that finished or got further, until it has.
+        kept="$dst/$rel"
+        if [[ -f "$kept/summary.json" ]]; then
+            echo "keep-results: $rel is unfinished; keeping the finished run in $dst" >&2
+            continue
+        elif [[ -f "$run/metrics.jsonl" && -f "$kept/metrics.jsonl" ]] \
+            && (( $(wc -l < "$run/metrics.jsonl") < $(wc -l < "$kept/metrics.jsonl") )); then
+            echo "keep-results: $rel is behind the unfinished run kept; keeping that one in $dst" >&2
+            continue
+        fi
     fi
     mkdir -p "$dst/$rel"
     for f in run.json config.toml metrics.jsonl summary.json; do
