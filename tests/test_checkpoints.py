@@ -185,7 +185,7 @@ def test_a_failing_trainer_leaves_the_last_good_checkpoint(server_factory, tmp_p
     # checkpoint is still the latest and still loads.
     assert st.gradient_steps == counters["gradient_steps"]
     assert _latest_meta(ckpt)[0] == name
-    again = server_factory(args=["--checkpoint-dir", str(ckpt)])
+    again = server_factory(args=["--checkpoint-dir", str(ckpt), *FROZEN])
     with AgentClient(again.address) as c:
         assert c.status().gradient_steps == counters["gradient_steps"]
 
