@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from reswm_client.metrics import control_metrics, energy, mean_abs_change, smoothness
+from reswm_client.metrics import control_metrics, energy, mean_abs_change, saturation, sign_changes, smoothness
 
 
 def test_a_constant_action_scores_zero_change_and_zero_high_frequency():
@@ -29,3 +29,13 @@ def test_alternating_actions_are_the_least_smooth():
     bang_bang = np.where(t % 2 == 0, 1.0, -1.0)
     assert smoothness(bang_bang) > smoothness(np.sin(2 * np.pi * 0.05 * t))
     assert control_metrics(bang_bang)["mean_abs_change"] == pytest.approx(2.0)
+
+
+def test_sign_changes_and_saturation_by_hand():
+    assert sign_changes([1.0, -1.0, 1.0, -1.0]) == 1.0
+    assert sign_changes([0.2, 0.5, 0.9, 0.1]) == 0.0
+    # Per dimension: the first flips once in 3 steps, the second twice.
+    assert sign_changes([[0.5, 0.5], [0.5, -0.5], [-0.5, 0.5], [-0.5, 0.5]]) == pytest.approx(3 / 6)
+    assert sign_changes([0.3]) == 0.0
+    assert saturation([0.95, -0.99, 0.5, -0.9]) == 0.5  # 0.9 itself is inside
+    assert saturation([[1.0, 0.0], [0.0, 0.0]], bound=0.5) == 0.25

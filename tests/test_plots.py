@@ -7,7 +7,7 @@ import pytest
 from reswm_client import plots
 
 
-def write_run(root, env, variant, seed, evals, random=0.0, train=()):
+def write_run(root, env, variant, seed, evals, random=0.0, train=(), trace=(0, 1, 2)):
     folder = root / env.replace("/", "-") / variant / f"seed{seed}"
     folder.mkdir(parents=True)
     (folder / "run.json").write_text(json.dumps({"env": env, "variant": variant, "seed": seed}))
@@ -15,7 +15,7 @@ def write_run(root, env, variant, seed, evals, random=0.0, train=()):
     rows += [{"type": "train", "agent_steps": steps, "return": ret, "wall_s": 0.0} for steps, ret in train]
     for i, (steps, ret) in enumerate(evals):
         rows.append({"type": "eval", "agent_steps": steps, "env_steps": steps, "return_mean": ret,
-                     "wall_s": 60.0 * i, "trace": [0, 1, 2], "mean_abs_change_mean": 1.0,
+                     "wall_s": 60.0 * i, "trace": list(trace), "mean_abs_change_mean": 1.0,
                      "smoothness_mean": 0.5, "energy_mean": 3.0})
     (folder / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
     (folder / "summary.json").write_text("{}")
@@ -93,3 +93,14 @@ def test_the_budget_table_gives_the_seeds_mean_and_each_seed(tmp_path):
     assert rows == ["| dmc/cartpole-swingup | V4 full (ResWM) | 2 | 200.0 ± 100.0 | 500.0 (1) | – |",
                     "| | V4 full (ResWM), seed 0 | 1 | 100.0 | – | |",
                     "| | V4 full (ResWM), seed 1 | 1 | 300.0 | 500.0 | |"]
+
+
+def test_the_control_table_counts_sign_changes_and_saturation_of_the_final_traced_episode(tmp_path):
+    # Seed 0 alternates at the box's edge (3 sign changes in 3 steps, all saturated); seed 1
+    # stays positive and saturates half the time.
+    write_run(tmp_path, "dmc/cartpole-swingup", "full", 0, [(0, 1.0), (100, 2.0)], trace=[1.0, -1.0, 1.0, -1.0])
+    write_run(tmp_path, "dmc/cartpole-swingup", "full", 1, [(0, 1.0), (100, 2.0)], trace=[0.95, 0.5, 0.99, 0.1])
+    assert plots.main([str(tmp_path), "--budgets", ""]) == 0
+    section = (tmp_path / "report" / "table.md").read_text().split("### Control metrics")[1]
+    row, = [line for line in section.splitlines() if line.startswith("| dmc/")]
+    assert row.endswith("| 0.500 ± 0.500 | 0.750 ± 0.250 |")

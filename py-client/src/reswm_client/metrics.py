@@ -39,6 +39,23 @@ def energy(actions) -> float:
     return float((a**2).sum())
 
 
+def sign_changes(actions) -> float:
+    """The share of steps t ≥ 1 at which a_t's sign differs from a_{t−1}'s, over dimensions:
+    1 for bang-bang alternation, 0 for a policy that keeps to one side."""
+    a = _as_2d(actions)
+    if len(a) < 2:
+        return 0.0
+    s = np.sign(a)
+    return float((s[1:] != s[:-1]).mean())
+
+
+def saturation(actions, bound: float = 0.9) -> float:
+    """The share of steps and dimensions with |a_t| > ``bound``: how much of the time the
+    policy sits at the edge of its box."""
+    a = _as_2d(actions)
+    return float((np.abs(a) > bound).mean()) if a.size else 0.0
+
+
 def control_metrics(actions) -> dict[str, float]:
     return {
         "mean_abs_change": mean_abs_change(actions),

@@ -6,7 +6,8 @@ Writes curves-<env>.png (eval return against env steps and against wall-clock, m
 and spread over seeds, every variant), traces-<env>.png (the action trace of each
 variant's last evaluation episode, first seed), and table.md (returns at fixed env-step
 budgets and at the end, beside the paper's where it gives them, and control metrics,
-mean ± std over seeds). With --partial, runs still going count too, up to where they are.
+mean ± std over seeds, with how often the traced episode's action changes sign or saturates).
+With --partial, runs still going count too, up to where they are.
 """
 from __future__ import annotations
 
@@ -20,6 +21,8 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+
+from reswm_client.metrics import saturation, sign_changes  # noqa: E402
 
 # The conventional agent, then the paper's V1 … V4; the plug-in agents after, each baseline before +ResWM.
 ORDER = {"plain": "plain Dreamer", "absolute": "V1 absolute", "no-odl": "V2 no-odl", "no-reg": "V3 no-reg",
@@ -291,15 +294,21 @@ def table(runs: dict, budgets: list[int] = ()) -> str:
     random = [_stat([r["random"] for seeds in runs[e].values() for r in seeds]) for e in envs]
     lines.append("| random policy | " + " | ".join(random) + " |")
     lines += ["", "### Control metrics at the final evaluation (mean ± std over seeds; lower is smoother / cheaper)", "",
-              "| task | variant | seeds | env steps | mean abs(a_t − a_t−1) | smoothness (FFT) | energy Σ‖a_t‖² |",
-              "|---|---|---:|---:|---:|---:|---:|"]
+              "The last two columns are of the traced episode alone (the first of the evaluation): the share of "
+              "steps whose action changes sign, and of steps with |a_t| > 0.9 (near bang-bang when both are high).",
+              "",
+              "| task | variant | seeds | env steps | mean abs(a_t − a_t−1) | smoothness (FFT) | energy Σ‖a_t‖² "
+              "| sign changes | abs(a_t) > 0.9 |",
+              "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
     for e in envs:
         for v in _variants(runs[e]):
             seeds = runs[e][v]
             last = [r["evals"][-1] for r in seeds]
             lines.append(f"| {e} | {ORDER.get(v, v)} | {len(seeds)} | {last[0]['env_steps']} | "
                          f"{_stat([x['mean_abs_change_mean'] for x in last], 3)} | "
-                         f"{_stat([x['smoothness_mean'] for x in last], 3)} | {_stat([x['energy_mean'] for x in last])} |")
+                         f"{_stat([x['smoothness_mean'] for x in last], 3)} | {_stat([x['energy_mean'] for x in last])} | "
+                         f"{_stat([sign_changes(x['trace']) for x in last], 3)} | "
+                         f"{_stat([saturation(x['trace']) for x in last], 3)} |")
     return "\n".join(lines) + "\n"
 
 
