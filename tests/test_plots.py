@@ -7,10 +7,11 @@ import pytest
 from reswm_client import plots
 
 
-def write_run(root, env, variant, seed, evals, random=0.0, train=(), trace=(0, 1, 2)):
-    folder = root / env.replace("/", "-") / variant / f"seed{seed}"
+def write_run(root, env, variant, seed, evals, random=0.0, train=(), trace=(0, 1, 2), agent=None):
+    folder = root / env.replace("/", "-") / (f"{agent}-{variant}" if agent else variant) / f"seed{seed}"
     folder.mkdir(parents=True)
-    (folder / "run.json").write_text(json.dumps({"env": env, "variant": variant, "seed": seed}))
+    spec = {"env": env, "variant": variant, "seed": seed} | ({"agent": agent} if agent else {})
+    (folder / "run.json").write_text(json.dumps(spec))
     rows = [{"type": "random", "mean": random}]
     rows += [{"type": "train", "agent_steps": steps, "return": ret, "wall_s": 0.0} for steps, ret in train]
     for i, (steps, ret) in enumerate(evals):
@@ -93,6 +94,17 @@ def test_the_budget_table_gives_the_seeds_mean_and_each_seed(tmp_path):
     assert rows == ["| dmc/cartpole-swingup | V4 full (ResWM) | 2 | 200.0 ± 100.0 | 500.0 (1) | – |",
                     "| | V4 full (ResWM), seed 0 | 1 | 100.0 | – | |",
                     "| | V4 full (ResWM), seed 1 | 1 | 300.0 | 500.0 | |"]
+
+
+def test_plug_in_variants_are_named_for_their_agent_and_ordered_after_its_baseline(tmp_path):
+    for variant in ("no-odl", "full", "absolute"):
+        write_run(tmp_path, "dmc/cartpole-swingup", variant, 0, [(0, 1.0), (100_000, 2.0)], agent="rad")
+    assert plots.main([str(tmp_path), "--budgets", "100000"]) == 0
+    section = (tmp_path / "report" / "table.md").read_text().split("### Evaluation return at fixed budgets")[1]
+    names = [line.split(" | ")[1] for line in section.split("###")[0].splitlines() if line.startswith("| dmc/")]
+    # The paper has no column for the ablated plug-in agent.
+    assert names == ["RAD", "RAD + ResWM", "RAD + ResWM (no ODL)"]
+    assert "| RAD + ResWM (no ODL) | 1 | 2.0 | – |" in section
 
 
 def test_the_control_table_counts_sign_changes_and_saturation_of_the_final_traced_episode(tmp_path):

@@ -24,11 +24,14 @@ import numpy as np  # noqa: E402
 
 from reswm_client.metrics import saturation, sign_changes  # noqa: E402
 
-# The conventional agent, then the paper's V1 … V4; the plug-in agents after, each baseline before +ResWM.
+# The conventional agent, then the paper's V1 … V4; the plug-in agents after, each baseline, then
+# +ResWM, then +ResWM with a part dropped.
 ORDER = {"plain": "plain Dreamer", "absolute": "V1 absolute", "no-odl": "V2 no-odl", "no-reg": "V3 no-reg",
-         "full": "V4 full (ResWM)",
-         "sac absolute": "pixel SAC", "sac full": "pixel SAC + ResWM", "deepmdp absolute": "DeepMDP",
-         "deepmdp full": "DeepMDP + ResWM", "rad absolute": "RAD", "rad full": "RAD + ResWM"}
+         "full": "V4 full (ResWM)"}
+ORDER |= {f"{agent} {variant}": name + suffix
+          for agent, name in (("sac", "pixel SAC"), ("deepmdp", "DeepMDP"), ("rad", "RAD"))
+          for variant, suffix in (("absolute", ""), ("full", " + ResWM"), ("no-odl", " + ResWM (no ODL)"),
+                                  ("no-reg", " + ResWM (no regularisers)"))}
 
 # The paper's headline table at 100K env steps (mean ± std over 5 seeds), by task.
 PAPER_100K = {
