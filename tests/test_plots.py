@@ -7,10 +7,10 @@ import pytest
 from reswm_client import plots
 
 
-def write_run(root, env, variant, seed, evals, random=0.0, train=(), trace=(0, 1, 2), agent=None):
+def write_run(root, env, variant, seed, evals, random=0.0, train=(), trace=(0, 1, 2), agent=None, env_args=None):
     folder = root / env.replace("/", "-") / (f"{agent}-{variant}" if agent else variant) / f"seed{seed}"
     folder.mkdir(parents=True)
-    spec = {"env": env, "variant": variant, "seed": seed} | ({"agent": agent} if agent else {})
+    spec = {"env": env, "variant": variant, "seed": seed, "env_args": env_args or {}} | ({"agent": agent} if agent else {})
     (folder / "run.json").write_text(json.dumps(spec))
     rows = [{"type": "random", "mean": random}]
     rows += [{"type": "train", "agent_steps": steps, "return": ret, "wall_s": 0.0} for steps, ret in train]
@@ -105,6 +105,15 @@ def test_plug_in_variants_are_named_for_their_agent_and_ordered_after_its_baseli
     # The paper has no column for the ablated plug-in agent.
     assert names == ["RAD", "RAD + ResWM", "RAD + ResWM (no ODL)"]
     assert "| RAD + ResWM (no ODL) | 1 | 2.0 | – |" in section
+    assert "| RAD + ResWM | 1 | 2.0 | 813 ± 36 |" in section
+
+
+def test_a_distracting_background_gets_no_paper_column(tmp_path):
+    write_run(tmp_path, "dmc/cartpole-swingup", "full", 0, [(0, 1.0), (100_000, 2.0)], agent="rad",
+              env_args={"background": "images", "action_repeat": 8})
+    assert plots.main([str(tmp_path), "--budgets", "100000"]) == 0
+    table = (tmp_path / "report" / "table.md").read_text()
+    assert "| dmc/cartpole-swingup action_repeat=8 background=images | RAD + ResWM | 1 | 2.0 | – |" in table
 
 
 def test_the_control_table_counts_sign_changes_and_saturation_of_the_final_traced_episode(tmp_path):

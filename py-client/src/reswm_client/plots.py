@@ -189,7 +189,9 @@ def budget_table(runs: dict, budgets: list[int]) -> list[str]:
         return " | ".join(out)
 
     for e in sorted(runs):
-        paper = dict(zip(PAPER_COLUMNS, PAPER_100K.get(e.split(" ")[0], ()), strict=False))
+        # The paper's table is of the plain tasks: a distracting background is another task.
+        plain = "background=" not in e
+        paper = dict(zip(PAPER_COLUMNS, PAPER_100K.get(e.split(" ")[0], ()) if plain else (), strict=False))
         for v in _variants(runs[e]):
             seeds = runs[e][v]
             lines.append(f"| {e} | {ORDER.get(v, v)} | {len(seeds)} | {cells(seeds)} | {paper.get(v, '–')} |")
