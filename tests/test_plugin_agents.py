@@ -54,13 +54,14 @@ def returns(client, env, episodes, eval, seed, wait=False):
     return out
 
 
-@pytest.mark.parametrize("agent,variant,side", [
-    ("sac", "absolute", 16), ("sac", "full", 16), ("rad", "full", 20), ("deepmdp", "absolute", 16),
+@pytest.mark.parametrize("agent,variant,side,extra", [
+    ("sac", "absolute", 16, []), ("sac", "full", 16, []), ("rad", "full", 20, []), ("deepmdp", "absolute", 16, []),
+    ("rad", "full", 20, ["--set", "model.shared_odl_encoder=true"]),  # the ODL with f' = f
 ])
-def test_each_plug_in_agent_improves_its_return(server_factory, agent, variant, side):
+def test_each_plug_in_agent_improves_its_return(server_factory, agent, variant, side, extra):
     # A one-step task: a short horizon makes its values quick to learn.
     server = server_factory(args=["--agent", agent, "--variant", variant, "--set", "train.prefill_steps=100",
-                                  "--set", "sac.gamma=0.5"])
+                                  "--set", "sac.gamma=0.5", *extra])
     env = Brightness(side)
     with AgentClient(server.address, timeout=30) as c:
         st = c.status()

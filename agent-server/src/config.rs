@@ -167,6 +167,8 @@ pub struct SacParts {
     pub prev_action_input: bool,
     /// The encoder is the ODL, `LN(FC(f(o_t) − f'(o_{t−1})))`.
     pub odl: bool,
+    /// f' is f, one conv stack (`model.shared_odl_encoder`, as for the world model).
+    pub odl_shared: bool,
     /// The δa KL to N(0, σ²) and the energy penalty join the actor loss.
     pub residual_reg: bool,
     /// A latent transition and reward head on the encoder (conditioned on δa with
@@ -189,10 +191,12 @@ impl Config {
     pub fn sac_parts(&self) -> SacParts {
         let (v, s) = (self.model.variant, &self.sac);
         let residual = s.residual.unwrap_or(v.residual_actions());
+        let odl = s.odl.unwrap_or(v.residual_actions() && v.difference_encoder());
         SacParts {
             residual,
             prev_action_input: s.prev_action_input.unwrap_or(v.residual_actions()),
-            odl: s.odl.unwrap_or(v.residual_actions() && v.difference_encoder()),
+            odl,
+            odl_shared: odl && self.model.shared_odl_encoder,
             residual_reg: s.residual_reg.unwrap_or(v.regularized()),
             latent_model: s.latent_model.unwrap_or(self.agent == AgentKind::Deepmdp || v.residual_actions()),
             augment: self.agent == AgentKind::Rad,

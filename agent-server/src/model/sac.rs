@@ -2,9 +2,9 @@
 //! stack (stride 2, then stride 1, 3x3 kernels, ReLU) with an FC → LayerNorm → tanh head;
 //! twin Q networks and a Gaussian actor, MLPs with ReLU. The ResWM parts, each a switch
 //! (`SacParts`):
-//! - the ODL encoder: the head takes `f(o_t) − f'(o_{t−1})` of two conv stacks, so it is
-//!   `tanh(LN(FC(f(o_t) − f'(o_{t−1}))))`: the paper's ODL, ending in SAC-AE's tanh as
-//!   the plain encoder does;
+//! - the ODL encoder: the head takes `f(o_t) − f'(o_{t−1})` of two conv stacks (or of one,
+//!   f' = f, with `odl_shared`), so it is `tanh(LN(FC(f(o_t) − f'(o_{t−1}))))`: the paper's
+//!   ODL, ending in SAC-AE's tanh as the plain encoder does;
 //! - `a_{t−1}` as an input of actor and critic;
 //! - the latent model: a transition `z_{t+1} ≈ T(z_t, u_t)` and a reward head `R(z_t, u_t)`
 //!   on the encoder's features (DeepMDP's losses; `u_t` is δa_t with residual actions).
@@ -63,13 +63,9 @@ impl Convs {
         Convs { layers, dtype }
     }
 
-    /// [B, C, S, S] in [0, 1] → [B, filters · s · s], float32.
-    fn forward(&self, x: &Tensor) -> Tensor {
-        self.maps(x).flatten(1, -1)
-    }
-
-    /// The last layer's feature maps, [B, filters, s, s] float32. Input and weights go in
-    /// channels-last: NCHW frame stacks cost oneDNN a reorder on every pass (README, Speed).
+    /// [B, C, S, S] in [0, 1] → the last layer's feature maps, [B, filters, s, s] float32.
+    /// Input and weights go in channels-last: NCHW frame stacks cost oneDNN a reorder on
+    /// every pass (README, Speed).
     fn maps(&self, x: &Tensor) -> Tensor {
         let mut x = channels_last(&x.to_kind(self.dtype));
         for (i, c) in self.layers.iter().enumerate() {
@@ -96,29 +92,42 @@ pub fn conv_side(side: i64, layers: i64) -> i64 {
 #[derive(Debug)]
 pub struct Encoder {
     f: Convs,
-    f_prev: Option<Convs>,
+    prev: Prev,
+}
+
+/// What the encoder subtracts from `f(o_t)`.
+#[derive(Debug)]
+enum Prev {
+    Nothing,
+    /// `f(o_{t−1})`: f' is f.
+    Shared,
+    /// `f'(o_{t−1})` of a conv stack of its own.
+    Own(Convs),
 }
 
 impl Encoder {
-    fn new(vs: nn::Path, channels: i64, cfg: &SacConfig, odl: bool, dtype: Kind) -> Self {
+    fn new(vs: nn::Path, channels: i64, cfg: &SacConfig, parts: &SacParts, dtype: Kind) -> Self {
         let convs = |name| Convs::new(&vs / name, channels, cfg, dtype);
-        Encoder { f: convs("f"), f_prev: odl.then(|| convs("f_prev")) }
+        let prev = match (parts.odl, parts.odl_shared) {
+            (false, _) => Prev::Nothing,
+            (true, true) => Prev::Shared,
+            (true, false) => Prev::Own(convs("f_prev")),
+        };
+        Encoder { f: convs("f"), prev }
     }
 
     /// The maps the head reads, before flattening: `f(o_t) − f'(o_{t−1})`, or `f(o_t)`.
     pub fn maps(&self, obs: &Tensor, prev: &Tensor) -> Tensor {
-        match &self.f_prev {
-            Some(f_prev) => self.f.maps(obs) - f_prev.maps(prev),
-            None => self.f.maps(obs),
+        match &self.prev {
+            Prev::Nothing => self.f.maps(obs),
+            Prev::Shared => self.f.maps(obs) - self.f.maps(prev),
+            Prev::Own(f_prev) => self.f.maps(obs) - f_prev.maps(prev),
         }
     }
 
     /// `obs`, `prev`: stacks [B, C·k, S, S] in [0, 1].
     pub fn features(&self, obs: &Tensor, prev: &Tensor) -> Tensor {
-        match &self.f_prev {
-            Some(f_prev) => self.f.forward(obs) - f_prev.forward(prev),
-            None => self.f.forward(obs),
-        }
+        self.maps(obs, prev).flatten(1, -1)
     }
 }
 
@@ -180,9 +189,17 @@ pub struct Critic {
 }
 
 impl Critic {
-    fn new(vs: nn::Path, channels: i64, conv_out: i64, q_in: i64, cfg: &SacConfig, odl: bool, dtype: Kind) -> Self {
+    fn new(
+        vs: nn::Path,
+        channels: i64,
+        conv_out: i64,
+        q_in: i64,
+        cfg: &SacConfig,
+        parts: &SacParts,
+        dtype: Kind,
+    ) -> Self {
         Critic {
-            encoder: Encoder::new(&vs / "enc", channels, cfg, odl, dtype),
+            encoder: Encoder::new(&vs / "enc", channels, cfg, parts, dtype),
             head: Head::new(&vs / "enc" / "head", conv_out, cfg),
             q1: Mlp::new(&vs / "q1", q_in, cfg, 1),
             q2: Mlp::new(&vs / "q2", q_in, cfg, 1),
@@ -261,8 +278,8 @@ impl SacNets {
         let a_in = if parts.prev_action_input { 2 * action_dim } else { action_dim };
         let q_in = cfg.feature_dim + a_in;
         let actor_in = cfg.feature_dim + if parts.prev_action_input { action_dim } else { 0 };
-        let critic = Critic::new(&root / "critic", c, conv_out, q_in, cfg, parts.odl, dtype);
-        let target = Critic::new(&root / "target", c, conv_out, q_in, cfg, parts.odl, dtype);
+        let critic = Critic::new(&root / "critic", c, conv_out, q_in, cfg, &parts, dtype);
+        let target = Critic::new(&root / "target", c, conv_out, q_in, cfg, &parts, dtype);
         let actor = Actor {
             head: Head::new(&root / "actor" / "head", conv_out, cfg),
             mlp: Mlp::new(&root / "actor" / "mlp", actor_in, cfg, 2 * action_dim),
@@ -330,11 +347,46 @@ mod tests {
         let vs = nn::VarStore::new(Device::Cpu);
         let convs = Convs::new(vs.root(), 9, &cfg, Kind::Float);
         for side in [64, 84, 20] {
-            let out = convs.forward(&Tensor::zeros([2, 9, side, side], (Kind::Float, Device::Cpu)));
+            let out = convs.maps(&Tensor::zeros([2, 9, side, side], (Kind::Float, Device::Cpu)));
             let s = conv_side(side, cfg.conv_layers);
-            assert_eq!(out.size(), vec![2, 4 * s * s], "side {side}");
+            assert_eq!(out.size(), vec![2, 4, s, s], "side {side}");
         }
         assert_eq!(conv_side(84, 4), 35);
+    }
+
+    #[test]
+    fn the_odl_subtracts_f_prime_of_the_previous_stack_and_the_shared_one_is_one_stack() {
+        let _rng = crate::torch_rng_lock();
+        let mut cfg = Config::preset("tiny").unwrap();
+        cfg.sac.filters = 4;
+        let (obs, prev) = (
+            Tensor::rand([2, 9, 20, 20], (Kind::Float, Device::Cpu)),
+            Tensor::rand([2, 9, 20, 20], (Kind::Float, Device::Cpu)),
+        );
+        let max = |t: &Tensor| t.abs().max().double_value(&[]);
+        let mut encoder = |odl, shared| {
+            cfg.sac.odl = Some(odl);
+            cfg.model.shared_odl_encoder = shared;
+            let vs = nn::VarStore::new(Device::Cpu);
+            let e = Encoder::new(vs.root(), 9, &cfg.sac, &cfg.sac_parts(), Kind::Float);
+            let mut names: Vec<String> = vs.variables().into_keys().collect();
+            names.sort();
+            (e, names, vs)
+        };
+        let (plain, plain_vars, _vs) = encoder(false, true);
+        assert_eq!(max(&(plain.maps(&obs, &prev) - plain.f.maps(&obs))), 0.0, "plain: f(o_t) alone");
+        let (shared, shared_vars, _vs) = encoder(true, true);
+        assert_eq!(shared_vars, plain_vars, "f' = f: no second stack");
+        assert_eq!(max(&shared.maps(&obs, &obs)), 0.0, "f(o) − f(o)");
+        let d = shared.maps(&obs, &prev) - (shared.f.maps(&obs) - shared.f.maps(&prev));
+        assert_eq!(max(&d), 0.0);
+        let (own, own_vars, _vs) = encoder(true, false);
+        assert_eq!(own_vars.len(), 2 * plain_vars.len(), "f and f' each a stack");
+        let Prev::Own(f_prev) = &own.prev else { panic!("{:?}", own.prev) };
+        assert!(max(&own.maps(&obs, &obs)) > 1e-3, "f and f' start apart");
+        let d = own.maps(&obs, &prev) - (own.f.maps(&obs) - f_prev.maps(&prev));
+        assert_eq!(max(&d), 0.0, "f(o_t) − f'(o_{{t−1}}), in that order");
+        assert_eq!(max(&(own.features(&obs, &prev) - own.maps(&obs, &prev).flatten(1, -1))), 0.0);
     }
 
     #[test]
