@@ -108,12 +108,14 @@ enum Prev {
 impl Encoder {
     fn new(vs: nn::Path, channels: i64, cfg: &SacConfig, parts: &SacParts, dtype: Kind) -> Self {
         let convs = |name| Convs::new(&vs / name, channels, cfg, dtype);
+        // f first: a seed starts f and f' as it did before f' could be f.
+        let f = convs("f");
         let prev = match (parts.odl, parts.odl_shared) {
             (false, _) => Prev::Nothing,
             (true, true) => Prev::Shared,
             (true, false) => Prev::Own(convs("f_prev")),
         };
-        Encoder { f: convs("f"), prev }
+        Encoder { f, prev }
     }
 
     /// The maps the head reads, before flattening: `f(o_t) − f'(o_{t−1})`, or `f(o_t)`.
