@@ -98,6 +98,9 @@ pub struct SacConfig {
     /// folder from before this setting) started from libtorch's defaults.
     #[serde(default = "WeightInit::before_it_was_a_setting")]
     pub init: WeightInit,
+    /// The encoder heads end in tanh, as SAC-AE's do. RAD's code (CURL's, which it forks)
+    /// builds its actor's and critic's encoders without it: LN's output goes on as it is.
+    pub head_tanh: bool,
     /// ResWM parts, unset: from `model.variant`.
     pub residual: Option<bool>,
     pub prev_action_input: Option<bool>,
@@ -131,6 +134,7 @@ impl Default for SacConfig {
             log_std_max: 2.0,
             latent_weight: 1.0,
             init: WeightInit::Orthogonal,
+            head_tanh: true,
             residual: None,
             prev_action_input: None,
             odl: None,
@@ -681,6 +685,17 @@ mod tests {
         assert_eq!(old.sac, SacConfig { init: WeightInit::Torch, ..cfg.sac.clone() });
         let set = Config::load("cpu", None, &["sac.init=torch".into()]).unwrap();
         assert_eq!(set.sac, old.sac);
+    }
+
+    #[test]
+    fn a_config_from_before_sac_head_tanh_keeps_the_tanh_it_ran_with() {
+        let cfg = Config::load("cpu", None, &["sac.head_tanh=false".into()]).unwrap();
+        assert!(!cfg.sac.head_tanh);
+        let text = cfg.to_toml();
+        let old: String = text.lines().filter(|l| !l.starts_with("head_tanh =")).map(|l| format!("{l}\n")).collect();
+        assert_eq!(old.lines().count() + 1, text.lines().count(), "one head_tanh line");
+        let old: Config = toml::from_str(&old).unwrap();
+        assert_eq!(old.sac, SacConfig { head_tanh: true, ..cfg.sac.clone() });
     }
 
     #[test]

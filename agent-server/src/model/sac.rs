@@ -1,6 +1,7 @@
 //! The plug-in agents' networks, as SAC-AE and RAD build them: a conv encoder of a frame
 //! stack (stride 2, then stride 1, 3x3 kernels, ReLU) with an FC → LayerNorm → tanh head;
-//! twin Q networks and a Gaussian actor, MLPs with ReLU. The ResWM parts, each a switch
+//! twin Q networks and a Gaussian actor, MLPs with ReLU. (RAD's code drops the head's
+//! tanh: `sac.head_tanh = false`.) The ResWM parts, each a switch
 //! (`SacParts`):
 //! - the ODL encoder: the head takes `f(o_t) − f'(o_{t−1})` of two conv stacks (or of one,
 //!   f' = f, with `odl_shared`), so it is `tanh(LN(FC(f(o_t) − f'(o_{t−1}))))`: the paper's
@@ -133,11 +134,12 @@ impl Encoder {
     }
 }
 
-/// FC → LayerNorm → tanh.
+/// FC → LayerNorm → tanh (SAC-AE), or FC → LayerNorm (RAD's code; `sac.head_tanh`).
 #[derive(Debug)]
 pub struct Head {
     fc: nn::Linear,
     ln: nn::LayerNorm,
+    tanh: bool,
 }
 
 impl Head {
@@ -145,13 +147,19 @@ impl Head {
         Head {
             fc: linear(&vs / "fc", input, cfg.feature_dim, cfg),
             ln: nn::layer_norm(&vs / "ln", vec![cfg.feature_dim], Default::default()),
+            tanh: cfg.head_tanh,
         }
     }
 }
 
 impl Module for Head {
     fn forward(&self, xs: &Tensor) -> Tensor {
-        xs.apply(&self.fc).apply(&self.ln).tanh()
+        let h = xs.apply(&self.fc).apply(&self.ln);
+        if self.tanh {
+            h.tanh()
+        } else {
+            h
+        }
     }
 }
 
@@ -428,6 +436,27 @@ mod tests {
         let w = &vars["critic.enc.f.c0.weight"];
         assert!(w.select(3, 0).abs().min().double_value(&[]) > 0.0, "libtorch's init fills every tap");
         assert!(vars["critic.q1.l0.bias"].abs().max().double_value(&[]) > 0.0);
+    }
+
+    #[test]
+    fn the_head_ends_in_tanh_only_where_asked() {
+        let _rng = crate::torch_rng_lock();
+        let x = Tensor::randn([64, 30], (Kind::Float, Device::Cpu));
+        let head = |tanh| {
+            let cfg = SacConfig { feature_dim: 12, head_tanh: tanh, ..Default::default() };
+            let vs = nn::VarStore::new(Device::Cpu);
+            tch::manual_seed(3);
+            let h = Head::new(vs.root(), 30, &cfg);
+            let ln = x.apply(&h.fc).apply(&h.ln);
+            (h.forward(&x), ln, vs)
+        };
+        let max = |t: &Tensor| t.abs().max().double_value(&[]);
+        let (rad, ln, _vs) = head(false);
+        assert_eq!(max(&(&rad - &ln)), 0.0, "RAD's head: LayerNorm's output as it is");
+        assert!(max(&rad) > 1.5, "LayerNorm's output leaves [-1, 1]: {}", max(&rad));
+        let (sac_ae, ln_too, _vs) = head(true);
+        assert_eq!(max(&(&ln_too - &ln)), 0.0, "the same weights");
+        assert!(max(&(sac_ae - ln.tanh())) < 1e-6, "SAC-AE's head: tanh of it");
     }
 
     #[test]
