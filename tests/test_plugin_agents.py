@@ -1,6 +1,7 @@
 """The model-free plug-in agents (sac, rad, deepmdp), without and with the ResWM module,
 against the real server: each learns a small pixel task within seconds at the tiny size."""
 import time
+import tomllib
 
 import grpc
 import gymnasium as gym
@@ -66,6 +67,8 @@ def test_each_plug_in_agent_improves_its_return(server_factory, agent, variant, 
     with AgentClient(server.address, timeout=30) as c:
         st = c.status()
         assert (st.agent, st.variant) == (agent, variant)
+        # Each agent's encoder head as its authors' code builds it: no tanh after RAD's LayerNorm.
+        assert tomllib.loads(st.config_toml)["sac"]["head_tanh"] == (agent != "rad")
         trained = returns(c, env, 300, eval=False, seed=0, wait=True)
         final = returns(c, env, 10, eval=True, seed=1)
         st = c.status()

@@ -100,6 +100,8 @@ pub struct SacConfig {
     pub init: WeightInit,
     /// The encoder heads end in tanh, as SAC-AE's do. RAD's code (CURL's, which it forks)
     /// builds its actor's and critic's encoders without it: LN's output goes on as it is.
+    /// Where the presets, overlay and sets leave it unset, `load` gives rad RAD's head and
+    /// sac and deepmdp SAC-AE's; a saved config that does not say ran with the tanh.
     pub head_tanh: bool,
     /// ResWM parts, unset: from `model.variant`.
     pub residual: Option<bool>,
@@ -478,6 +480,7 @@ impl Config {
             let over: toml::Table = toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
             merge(&mut value, over);
         }
+        default_head_tanh(&mut value, sets)?;
         for set in sets {
             apply_set(&mut value, set)?;
         }
@@ -573,6 +576,28 @@ impl Config {
     pub fn to_toml(&self) -> String {
         toml::to_string(self).expect("config serialises")
     }
+}
+
+/// Fills in `sac.head_tanh` where the presets and overlay leave it out: each agent's head as
+/// its authors' code builds it (README, The plug-in agents). The agent is the one the sets
+/// end with, and a set of `sac.head_tanh` itself still wins.
+fn default_head_tanh(root: &mut toml::Table, sets: &[String]) -> Result<()> {
+    let mut section = match root.get("sac") {
+        Some(toml::Value::Table(sac)) if sac.contains_key("head_tanh") => return Ok(()),
+        Some(toml::Value::Table(sac)) => sac.clone(),
+        Some(_) => return Ok(()), // not a table: the parse below says so
+        None => toml::Table::new(),
+    };
+    let mut probe = root.clone();
+    section.insert("head_tanh".into(), true.into());
+    probe.insert("sac".into(), section.clone().into());
+    for set in sets {
+        apply_set(&mut probe, set)?;
+    }
+    let rad = probe.get("agent").and_then(toml::Value::as_str) == Some(AgentKind::Rad.name());
+    section.insert("head_tanh".into(), (!rad).into());
+    root.insert("sac".into(), section.into());
+    Ok(())
 }
 
 fn merge(base: &mut toml::Table, over: toml::Table) {
@@ -696,6 +721,26 @@ mod tests {
         assert_eq!(old.lines().count() + 1, text.lines().count(), "one head_tanh line");
         let old: Config = toml::from_str(&old).unwrap();
         assert_eq!(old.sac, SacConfig { head_tanh: true, ..cfg.sac.clone() });
+    }
+
+    #[test]
+    fn rad_gets_rads_head_and_the_others_sac_aes_unless_a_config_says() {
+        let head = |sets: &[&str]| {
+            let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
+            Config::load("tiny", None, &sets).unwrap().sac.head_tanh
+        };
+        assert!(!head(&["agent=\"rad\""]));
+        assert!(head(&["agent=\"sac\""]));
+        assert!(head(&["agent=\"deepmdp\""]));
+        assert!(head(&[]));
+        assert!(head(&["agent=\"rad\"", "sac.head_tanh=true"]));
+        assert!(!head(&["agent=\"sac\"", "sac.head_tanh=false"]));
+        // A run's saved config says which head it ran with, so a resume keeps it.
+        let ran = Config::load("tiny", None, &["agent=\"rad\"".into(), "sac.head_tanh=true".into()]).unwrap();
+        let path = std::env::temp_dir().join(format!("reswm-head-{}.toml", std::process::id()));
+        std::fs::write(&path, ran.to_toml()).unwrap();
+        assert!(Config::load("tiny", Some(&path), &[]).unwrap().sac.head_tanh);
+        std::fs::remove_file(&path).unwrap();
     }
 
     #[test]

@@ -46,8 +46,11 @@ fn main() -> anyhow::Result<()> {
     println!("|---|---|---|---:|---|---:|---:|{}", "---:|".repeat(phases.len()));
     for agent in [AgentKind::Sac, AgentKind::Rad, AgentKind::Deepmdp] {
         for variant in [Variant::Absolute, Variant::Full] {
-            let mut cfg = Config::load(&args.preset, None, &args.sets)?;
-            (cfg.agent, cfg.model.variant) = (agent, variant);
+            // The agent goes in before the sets, so that its defaults (the head) follow it.
+            let sets: Vec<String> =
+                [format!("agent=\"{}\"", agent.name())].into_iter().chain(args.sets.clone()).collect();
+            let mut cfg = Config::load(&args.preset, None, &sets)?;
+            cfg.model.variant = variant;
             let side = if agent == AgentKind::Rad { cfg.sac.crop + 12 } else { cfg.sac.crop };
             let spec = EnvSpec {
                 obs: ObsSpec::Pixels { height: side, width: side, channels: 3 },
