@@ -272,6 +272,37 @@ def test_a_larger_steps_takes_finished_runs_on_and_a_different_run_is_never_over
     assert json.loads((folder / "summary.json").read_text())["steps"] == 375
 
 
+def test_a_run_asked_under_older_defaults_is_read_as_it_ran(tmp_path):
+    # Before DEFAULTS 2, `rad` built SAC-AE's head (tanh after the LayerNorm) when nothing said:
+    # such a run is the run that now asks for that head, and not the run that asks for none.
+    def folder_of(agent, overrides):
+        folder = tmp_path / agent / str(len(overrides))
+        folder.mkdir(parents=True)
+        old = experiment.RunSpec("dmc/cartpole-swingup", {"action_repeat": 8}, "full", 0, "cpu", 100, 50, 5,
+                                 overrides=overrides, agent=agent)
+        recorded = experiment._as_recorded(old)
+        del recorded["defaults"]  # as run.json was written before the field
+        (folder / "run.json").write_text(json.dumps(recorded))
+        (folder / "summary.json").write_text("{}")
+        return folder, old
+
+    folder, old = folder_of("rad", ["sac.init=torch"])
+    tanh = experiment.RunSpec(**{**experiment._as_recorded(old), "overrides": ["sac.init=torch", "sac.head_tanh=true"]})
+    assert experiment.plan(tanh, folder) == "done"
+    with pytest.raises(ValueError, match="holds another run: overrides .*sac.head_tanh=true"):
+        experiment.plan(old, folder)  # today that asks for RAD's head
+    # One that said its head, and the other agents, mean what they meant.
+    said, spec = folder_of("rad", ["sac.init=torch", "sac.head_tanh=false"])
+    assert experiment.plan(spec, said) == "done"
+    sac, spec = folder_of("sac", [])
+    assert experiment.plan(spec, sac) == "done"
+    # A run.json of today's defaults is taken as written.
+    (folder / "run.json").write_text(json.dumps(experiment._as_recorded(old)))
+    assert experiment.plan(old, folder) == "done"
+    with pytest.raises(ValueError, match="holds another run"):
+        experiment.plan(tanh, folder)
+
+
 class DeadServer(Exception):
     def __init__(self):
         super().__init__("StatusCode.UNAVAILABLE: Socket closed")

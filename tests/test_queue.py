@@ -1,5 +1,6 @@
 """docker-less-scripts/queue.sh: a plan's commands one at a time; a stop reaches the one running."""
 import pathlib
+import shlex
 import shutil
 import signal
 import subprocess
@@ -72,3 +73,27 @@ def test_a_sweep_s_finished_runs_kept_in_results_are_restored_before_its_line_ru
     subprocess.run(cmd, cwd=tmp_path, check=True, capture_output=True, timeout=30)
     # A sweep with its own --root is left to its caller.
     assert log.read_text() == "x restored\ny not\n"
+
+
+def test_each_sweep_in_the_plan_takes_the_runs_kept_for_it_as_its_own(tmp_path, monkeypatch):
+    # A line that asks for its kept runs differently stops the queue at that line, on a fresh
+    # machine, minutes into a session (as the rad lines did once `rad` changed its default head).
+    from reswm_client import experiment
+
+    monkeypatch.setattr(experiment, "run_one", lambda *_, **__: None)
+    results = SCRIPT.parent / "results"
+    lines = [shlex.split(line) for line in (SCRIPT.parent / "plan.txt").read_text().splitlines()
+             if "reswm_client.experiment" in line and not line.lstrip().startswith("#")]
+    assert lines
+    checked = 0
+    for argv in lines:
+        args = argv[argv.index("reswm_client.experiment") + 1:]
+        name = args[args.index("--name") + 1]
+        for summary in (results / name).rglob("summary.json"):  # what queue.sh restores
+            folder = tmp_path / name / summary.parent.relative_to(results / name)
+            folder.mkdir(parents=True, exist_ok=True)
+            for f in ("run.json", "summary.json"):
+                shutil.copy(summary.parent / f, folder / f)
+        assert experiment.main([*args, "--root", str(tmp_path)]) == 0, argv
+        checked += (tmp_path / name).exists()
+    assert checked

@@ -50,6 +50,10 @@ from reswm_envs import make_env
 
 VARIANTS = ("full", "absolute", "no-odl", "no-reg", "plain")
 
+# Which server defaults a run's overrides are relative to; a run.json without it is of 1.
+# 2: `rad` builds RAD's encoder head (no tanh after its LayerNorm) unless a config says.
+DEFAULTS = 2
+
 
 @dataclass
 class RunSpec:
@@ -65,6 +69,7 @@ class RunSpec:
     overrides: list[str] = field(default_factory=list)
     agent: str = "dreamer"
     envs: int = 1  # training envs stepped together (one session each); evaluation uses one
+    defaults: int = DEFAULTS
 
     def folder(self, root: pathlib.Path, name: str) -> pathlib.Path:
         slug = self.env.replace("/", "-") + "".join(f"-{k}={v}" for k, v in sorted(self.env_args.items()))
@@ -122,12 +127,19 @@ def _as_recorded(spec: RunSpec) -> dict:
 
 
 def _recorded(folder: pathlib.Path) -> dict | None:
-    """What the run in ``folder`` was asked to do (its run.json), None where there is none."""
+    """What the run in ``folder`` was asked to do (its run.json), None where there is none,
+    in today's defaults: a run asked under older ones gets the overrides that say what it ran."""
     try:
         # (runs written before the agent field were of the world model)
-        return {"agent": "dreamer", "envs": 1, **json.loads((folder / "run.json").read_text())}
+        recorded = {"agent": "dreamer", "envs": 1, "defaults": 1, **json.loads((folder / "run.json").read_text())}
     except (OSError, ValueError, TypeError):  # (TypeError: a run.json that is not an object)
         return None
+    if recorded["defaults"] == 1:
+        overrides = list(recorded.get("overrides") or [])
+        if recorded["agent"] == "rad" and not any(str(o).startswith("sac.head_tanh=") for o in overrides):
+            recorded["overrides"] = [*overrides, "sac.head_tanh=true"]
+        recorded["defaults"] = 2
+    return recorded
 
 
 def plan(spec: RunSpec, folder: pathlib.Path) -> str:
