@@ -480,10 +480,10 @@ impl Config {
             let over: toml::Table = toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
             merge(&mut value, over);
         }
-        default_head_tanh(&mut value, sets)?;
         for set in sets {
             apply_set(&mut value, set)?;
         }
+        default_head_tanh(&mut value);
         let cfg: Config = toml::Value::Table(value).try_into().context("invalid config")?;
         cfg.validate()?;
         Ok(cfg)
@@ -578,26 +578,14 @@ impl Config {
     }
 }
 
-/// Fills in `sac.head_tanh` where the presets and overlay leave it out: each agent's head as
-/// its authors' code builds it (README, The plug-in agents). The agent is the one the sets
-/// end with, and a set of `sac.head_tanh` itself still wins.
-fn default_head_tanh(root: &mut toml::Table, sets: &[String]) -> Result<()> {
-    let mut section = match root.get("sac") {
-        Some(toml::Value::Table(sac)) if sac.contains_key("head_tanh") => return Ok(()),
-        Some(toml::Value::Table(sac)) => sac.clone(),
-        Some(_) => return Ok(()), // not a table: the parse below says so
-        None => toml::Table::new(),
-    };
-    let mut probe = root.clone();
-    section.insert("head_tanh".into(), true.into());
-    probe.insert("sac".into(), section.clone().into());
-    for set in sets {
-        apply_set(&mut probe, set)?;
-    }
-    let rad = probe.get("agent").and_then(toml::Value::as_str) == Some(AgentKind::Rad.name());
-    section.insert("head_tanh".into(), (!rad).into());
-    root.insert("sac".into(), section.into());
-    Ok(())
+/// Fills in `sac.head_tanh` where the presets, overlay and sets leave it out: each agent's
+/// head as its authors' code builds it (README, The plug-in agents).
+fn default_head_tanh(root: &mut toml::Table) {
+    let rad = root.get("agent").and_then(toml::Value::as_str) == Some(AgentKind::Rad.name());
+    let sac = root.entry("sac").or_insert_with(|| toml::Table::new().into());
+    if let toml::Value::Table(sac) = sac {
+        sac.entry("head_tanh").or_insert((!rad).into());
+    } // (not a table: the parse after says so)
 }
 
 fn merge(base: &mut toml::Table, over: toml::Table) {
@@ -613,6 +601,7 @@ fn merge(base: &mut toml::Table, over: toml::Table) {
 
 /// Keys no preset sets (unset, they follow another), which `--set` may still set.
 const OPTIONAL: &[&str] = &[
+    "sac.head_tanh",
     "sac.residual",
     "sac.prev_action_input",
     "sac.odl",
