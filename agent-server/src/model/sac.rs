@@ -4,8 +4,8 @@
 //! tanh: `sac.head_tanh = false`.) The ResWM parts, each a switch
 //! (`SacParts`):
 //! - the ODL encoder: the head takes `f(o_t) − f'(o_{t−1})` of two conv stacks (or of one,
-//!   f' = f, with `odl_shared`), so it is `tanh(LN(FC(f(o_t) − f'(o_{t−1}))))`: the paper's
-//!   ODL, ending in SAC-AE's tanh as the plain encoder does;
+//!   f' = f, with `odl_shared`), so it is `LN(FC(f(o_t) − f'(o_{t−1})))`, the paper's ODL,
+//!   then the head's tanh where the plain encoder has one;
 //! - `a_{t−1}` as an input of actor and critic;
 //! - the latent model: a transition `z_{t+1} ≈ T(z_t, u_t)` and a reward head `R(z_t, u_t)`
 //!   on the encoder's features (DeepMDP's losses; `u_t` is δa_t with residual actions).
