@@ -5,7 +5,7 @@
 # from their checkpoints, so the same queue started again after a stop goes on where it was;
 # on a fresh machine each sweep's finished runs are restored from results/ before it starts:
 #
-#   mkdir -p runs/logs; setsid nohup docker-less-scripts/queue.sh [PLAN] > runs/logs/queue.log 2>&1 &
+#   mkdir -p runs/logs; setsid nohup docker-less-scripts/queue.sh [PLAN] >> runs/logs/queue.log 2>&1 &
 #   pkill -TERM -f docker-less-scripts/queue.sh      # the sweep checkpoints; the queue stops
 #
 # SIGTERM or SIGINT goes to the command running (a sweep checkpoints its run and exits) and
