@@ -88,10 +88,11 @@ def random_returns(env, episodes: int, seed: int) -> list[float]:
     return returns
 
 
-def evaluate(client: AgentClient, env, episodes: int, seed: int) -> list[dict]:
-    """Deterministic episodes in an eval session (nothing stored); one record each.
-    Control metrics are computed on a_t in the policy's space (one-hot for discrete)."""
-    agent = client.open_session(env.observation_space, env.action_space, eval=True)
+def evaluate(client: AgentClient, env, episodes: int, seed: int, sampled: bool = False) -> list[dict]:
+    """Deterministic episodes in an eval session (nothing stored), or with ``sampled`` the
+    policy's sampled actions in a training session (stored); one record each. Control
+    metrics are computed on a_t in the policy's space (one-hot for discrete)."""
+    agent = client.open_session(env.observation_space, env.action_space, eval=not sampled)
     driver = Driver(env, agent)
     records, policy_actions = [], []
     driver.on_step(lambda step: policy_actions.append(agent.last.action))

@@ -1,0 +1,121 @@
+"""Evaluates a run's checkpoint again: more episodes than the run's own evaluations, and
+the policy's sampled actions beside its greedy ones, paired episode by episode.
+
+    python -m reswm_client.evaluate RUN_FOLDER [--checkpoint ckpt-N] [--episodes 20]
+        [--modes greedy,sampled] [--seed 20000] [--out FILE.json]
+
+A server with the run's agent, variant and overrides loads a copy of the checkpoint (the
+run's own ``ckpt/`` is only read, so a run that is going on can be evaluated) and never
+trains. ``greedy`` episodes are eval sessions, as the run's evaluations are (the policy's
+mean, nothing stored); ``sampled`` ones a training session, the actions the run's training
+episodes took, whose transitions go to the copy and are dropped with it. Every mode plays
+the same env seeds, so episode i of one starts where episode i of another does.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import shutil
+import statistics
+import sys
+import tempfile
+
+from reswm_client.client import AgentClient
+from reswm_client.experiment import _recorded, evaluate
+from reswm_client.server import LocalServer
+from reswm_envs import make_env
+
+MODES = ("greedy", "sampled")
+# Never reached: the server acts and stores, and its trainer waits for this much replay.
+NO_TRAINING = 10**12
+
+
+def newest(ckpt: pathlib.Path) -> str:
+    """The checkpoint ``ckpt/latest`` names."""
+    return (ckpt / "latest").read_text().strip()
+
+
+def evaluate_checkpoint(run: pathlib.Path, checkpoint: str | None = None, episodes: int = 20,
+                        modes: tuple[str, ...] = MODES, seed: int = 20_000, threads: int = 1) -> dict:
+    """Episodes of the run's policy at ``checkpoint`` (default: its newest), per mode: one
+    record each (return, length, control metrics, the actions a_t)."""
+    spec = _recorded(run)
+    if spec is None:
+        raise ValueError(f"{run} is not a run folder (no run.json)")
+    unknown = set(modes) - set(MODES)
+    if unknown:
+        raise ValueError(f"unknown modes {sorted(unknown)}; choose from {list(MODES)}")
+    checkpoint = checkpoint or newest(run / "ckpt")
+    source = run / "ckpt" / checkpoint
+    if not (source / "meta.toml").exists():
+        raise ValueError(f"{source} is not a checkpoint")
+    env_args = {k: tuple(v) if isinstance(v, list) else v for k, v in spec["env_args"].items()}
+    env = make_env(spec["env"], **env_args)
+    try:
+        with tempfile.TemporaryDirectory(prefix="reswm-evaluate-") as tmp:
+            ckpt = pathlib.Path(tmp) / "ckpt"
+            shutil.copytree(source, ckpt / checkpoint)
+            (ckpt / "latest").write_text(checkpoint)
+            args = ["--seed", str(spec["seed"]), "--agent", spec["agent"], "--variant", spec["variant"],
+                    "--checkpoint-dir", str(ckpt), "--set", f"train.threads={threads}"]
+            for s in [*spec["overrides"], f"train.prefill_steps={NO_TRAINING}"]:
+                args += ["--set", s]
+            with LocalServer(preset=spec["preset"], args=tuple(args), log_path=pathlib.Path(tmp) / "server.log") \
+                    as server, AgentClient(server.address) as client:
+                status = client.status()
+                out = {"run": str(run), "checkpoint": checkpoint, "gradient_steps": status.gradient_steps,
+                       "seed": seed, "modes": {}}
+                for mode in modes:
+                    out["modes"][mode] = evaluate(client, env, episodes, seed, sampled=mode == "sampled")
+                if client.status().gradient_steps != status.gradient_steps:
+                    raise RuntimeError("the server trained during the evaluation")
+    finally:
+        env.close()
+    return out
+
+
+def table(result: dict) -> str:
+    rows = ["| mode | episodes | return mean ± std | min | max | mean abs change | energy |",
+            "|---|---|---|---|---|---|---|"]
+    for mode, records in result["modes"].items():
+        r = [e["return"] for e in records]
+        change = statistics.fmean(e["mean_abs_change"] for e in records)
+        energy = statistics.fmean(e["energy"] for e in records)
+        rows.append(f"| {mode} | {len(r)} | {statistics.fmean(r):.1f} ± {statistics.pstdev(r):.1f} | {min(r):.1f} "
+                    f"| {max(r):.1f} | {change:.3f} | {energy:.1f} |")
+    return "\n".join(rows)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m reswm_client.evaluate", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("run", type=pathlib.Path, help="a run folder (with run.json and ckpt/)")
+    p.add_argument("--checkpoint", help="which ckpt-N in its ckpt/ (default: the newest)")
+    p.add_argument("--episodes", type=int, default=20)
+    p.add_argument("--modes", default=",".join(MODES), help="greedy, sampled or both")
+    p.add_argument("--seed", type=int, default=20_000, help="env seed of the first episode")
+    p.add_argument("--threads", type=int, default=1, help="the server's torch threads")
+    p.add_argument("--out", type=pathlib.Path, help="write every episode (returns, metrics, actions) here")
+    args = p.parse_args(argv)
+    try:
+        result = evaluate_checkpoint(args.run, args.checkpoint, args.episodes, tuple(args.modes.split(",")),
+                                     args.seed, args.threads)
+    except ValueError as e:
+        print(f"evaluate: {e}", file=sys.stderr)
+        return 2
+    print(f"{result['run']} at {result['checkpoint']} ({result['gradient_steps']} updates), "
+          f"env seeds {args.seed}..{args.seed + args.episodes - 1}")
+    print(table(result))
+    for mode, records in result["modes"].items():
+        print(f"{mode} returns: {[round(e['return'], 1) for e in records]}")
+    if args.out:
+        for records in result["modes"].values():
+            for e in records:
+                e["actions"] = e["actions"].tolist()
+        args.out.write_text(json.dumps(result, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
