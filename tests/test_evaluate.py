@@ -1,5 +1,6 @@
 """A run's checkpoint evaluated again: greedy and sampled episodes, the run's folder untouched."""
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -51,3 +52,8 @@ def test_what_is_not_a_run_or_a_mode_is_refused(run, tmp_path, capsys):
     assert "unknown modes ['noisy']" in capsys.readouterr().err
     assert evaluate.main([str(run), "--checkpoint", "ckpt-999"]) == 2
     assert "is not a checkpoint" in capsys.readouterr().err
+    kept = tmp_path / "kept"  # a run as results/ keeps it
+    kept.mkdir()
+    shutil.copy(run / "run.json", kept)
+    assert evaluate.main([str(kept)]) == 2
+    assert "holds no checkpoint" in capsys.readouterr().err

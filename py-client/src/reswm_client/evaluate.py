@@ -33,7 +33,10 @@ NO_TRAINING = 10**12
 
 def newest(ckpt: pathlib.Path) -> str:
     """The checkpoint ``ckpt/latest`` names."""
-    return (ckpt / "latest").read_text().strip()
+    try:
+        return (ckpt / "latest").read_text().strip()
+    except OSError:
+        raise ValueError(f"{ckpt} holds no checkpoint (results/ keeps none)") from None
 
 
 def evaluate_checkpoint(run: pathlib.Path, checkpoint: str | None = None, episodes: int = 20,
