@@ -22,7 +22,7 @@ import sys
 import tempfile
 
 from reswm_client.client import AgentClient
-from reswm_client.experiment import _recorded, evaluate
+from reswm_client.experiment import RunSpec, _recorded, evaluate, server_args
 from reswm_client.server import LocalServer
 from reswm_envs import make_env
 
@@ -43,9 +43,10 @@ def evaluate_checkpoint(run: pathlib.Path, checkpoint: str | None = None, episod
                         modes: tuple[str, ...] = MODES, seed: int = 20_000, threads: int = 1) -> dict:
     """Episodes of the run's policy at ``checkpoint`` (default: its newest), per mode: one
     record each (return, length, control metrics, the actions a_t)."""
-    spec = _recorded(run)
-    if spec is None:
+    recorded = _recorded(run)
+    if recorded is None:
         raise ValueError(f"{run} is not a run folder (no run.json)")
+    spec = RunSpec(**recorded)
     unknown = set(modes) - set(MODES)
     if unknown:
         raise ValueError(f"unknown modes {sorted(unknown)}; choose from {list(MODES)}")
@@ -53,18 +54,16 @@ def evaluate_checkpoint(run: pathlib.Path, checkpoint: str | None = None, episod
     source = run / "ckpt" / checkpoint
     if not (source / "meta.toml").exists():
         raise ValueError(f"{source} is not a checkpoint")
-    env_args = {k: tuple(v) if isinstance(v, list) else v for k, v in spec["env_args"].items()}
-    env = make_env(spec["env"], **env_args)
+    env_args = {k: tuple(v) if isinstance(v, list) else v for k, v in spec.env_args.items()}
+    env = make_env(spec.env, **env_args)
     try:
         with tempfile.TemporaryDirectory(prefix="reswm-evaluate-") as tmp:
             ckpt = pathlib.Path(tmp) / "ckpt"
             shutil.copytree(source, ckpt / checkpoint)
             (ckpt / "latest").write_text(checkpoint)
-            args = ["--seed", str(spec["seed"]), "--agent", spec["agent"], "--variant", spec["variant"],
-                    "--checkpoint-dir", str(ckpt), "--set", f"train.threads={threads}"]
-            for s in [*spec["overrides"], f"train.prefill_steps={NO_TRAINING}"]:
-                args += ["--set", s]
-            with LocalServer(preset=spec["preset"], args=tuple(args), log_path=pathlib.Path(tmp) / "server.log") \
+            # After the run's overrides, so that it wins over their prefill.
+            args = [*server_args(spec, ckpt, threads), "--set", f"train.prefill_steps={NO_TRAINING}"]
+            with LocalServer(preset=spec.preset, args=tuple(args), log_path=pathlib.Path(tmp) / "server.log") \
                     as server, AgentClient(server.address) as client:
                 status = client.status()
                 out = {"run": str(run), "checkpoint": checkpoint, "gradient_steps": status.gradient_steps,

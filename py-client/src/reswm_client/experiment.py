@@ -223,6 +223,15 @@ def run_one(spec: RunSpec, folder: pathlib.Path, progress=print, bar: bool = Fal
         return _run(spec, folder, progress, bar, None, threads)
 
 
+def server_args(spec: RunSpec, ckpt: pathlib.Path, threads: int | None, sets: tuple[str, ...] = ()) -> list[str]:
+    """The agent-server flags that build ``spec``'s agent on the checkpoints in ``ckpt``:
+    ``sets``, then the threads, then the run's own overrides, each a ``--set``."""
+    args = ["--seed", str(spec.seed), "--agent", spec.agent, "--variant", spec.variant, "--checkpoint-dir", str(ckpt)]
+    for s in [*sets, *([f"train.threads={threads}"] if threads else []), *spec.overrides]:
+        args += ["--set", s]
+    return args
+
+
 def _run(spec: RunSpec, folder: pathlib.Path, progress, bar: bool, kept: list[dict] | None,
          threads: int | None) -> dict:
     if kept is None:
@@ -243,14 +252,9 @@ def _run(spec: RunSpec, folder: pathlib.Path, progress, bar: bool, kept: list[di
 def _train(spec: RunSpec, folder: pathlib.Path, progress, bar: bool, kept: list[dict] | None,
            threads: int | None, env, eval_env) -> dict:
     repeat = getattr(env, "action_repeat", 1)
-    args = ["--seed", str(spec.seed), "--agent", spec.agent, "--variant", spec.variant,
-            "--checkpoint-dir", str(folder / "ckpt"), "--logdir", str(folder / "tb"),
-            # The runner's own session waits for the trainer: the server must not reclaim it meanwhile.
-            "--set", f"act.session_idle_s={int(3 * TRAINER_WAIT_S)}"]
-    if threads:
-        args += ["--set", f"train.threads={threads}"]
-    for s in spec.overrides:
-        args += ["--set", s]
+    # The runner's own session waits for the trainer: the server must not reclaim it meanwhile.
+    args = ["--logdir", str(folder / "tb"),
+            *server_args(spec, folder / "ckpt", threads, (f"act.session_idle_s={int(3 * TRAINER_WAIT_S)}",))]
     with LocalServer(preset=spec.preset, args=tuple(args), log_path=folder / "server.log") as server, \
             AgentClient(server.address) as client:
         status = client.status()
