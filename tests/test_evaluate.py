@@ -57,3 +57,25 @@ def test_what_is_not_a_run_or_a_mode_is_refused(run, tmp_path, capsys):
     shutil.copy(run / "run.json", kept)
     assert evaluate.main([str(kept)]) == 2
     assert "holds no checkpoint" in capsys.readouterr().err
+
+
+def test_a_checkpoint_pruned_while_being_copied(run, tmp_path, monkeypatch, capsys):
+    run = shutil.copytree(run, tmp_path / "run")
+    old = (run / "ckpt" / "latest").read_text().strip()
+    copytree = shutil.copytree
+
+    def prune_first(src, dst, **kw):
+        # What the run's next checkpoint does: write a newer one, point latest at it, prune this.
+        if src.name == old and src.exists():
+            copytree(src, src.parent / "ckpt-999999999")
+            (src.parent / "latest").write_text("ckpt-999999999")
+            shutil.rmtree(src)
+        return copytree(src, dst, **kw)
+
+    monkeypatch.setattr(evaluate.shutil, "copytree", prune_first)
+    assert evaluate.evaluate_checkpoint(run, episodes=1, modes=("greedy",))["checkpoint"] == "ckpt-999999999"
+
+    (run / "ckpt" / "ckpt-999999999").rename(run / "ckpt" / old)
+    (run / "ckpt" / "latest").write_text(old)
+    assert evaluate.main([str(run), "--checkpoint", old, "--episodes", "1"]) == 2
+    assert "was pruned by its run while being copied" in capsys.readouterr().err

@@ -39,6 +39,24 @@ def newest(ckpt: pathlib.Path) -> str:
         raise ValueError(f"{ckpt} holds no checkpoint (results/ keeps none)") from None
 
 
+def copy_checkpoint(ckpt: pathlib.Path, checkpoint: str, dest: pathlib.Path, named: bool, tries: int = 3) -> str:
+    """Copies ``checkpoint`` to ``dest`` as its only (latest) one; returns the name copied.
+    A running run prunes old checkpoints as it writes new ones, so a copy can lose its
+    source midway: the newest is then copied again, unless the caller named this one."""
+    for _ in range(tries):
+        try:
+            shutil.copytree(ckpt / checkpoint, dest / checkpoint)
+            (dest / "latest").write_text(checkpoint)
+            return checkpoint
+        except (FileNotFoundError, shutil.Error):
+            if named:
+                raise ValueError(f"{ckpt / checkpoint} was pruned by its run while being copied; "
+                                 f"name a newer one") from None
+            shutil.rmtree(dest, ignore_errors=True)
+            checkpoint = newest(ckpt)
+    raise ValueError(f"{ckpt}: its newest checkpoint was pruned during each of {tries} copies")
+
+
 def evaluate_checkpoint(run: pathlib.Path, checkpoint: str | None = None, episodes: int = 20,
                         modes: tuple[str, ...] = MODES, seed: int = 20_000, threads: int = 1) -> dict:
     """Episodes of the run's policy at ``checkpoint`` (default: its newest), per mode: one
@@ -50,17 +68,16 @@ def evaluate_checkpoint(run: pathlib.Path, checkpoint: str | None = None, episod
     unknown = set(modes) - set(MODES)
     if unknown:
         raise ValueError(f"unknown modes {sorted(unknown)}; choose from {list(MODES)}")
+    named = checkpoint is not None
     checkpoint = checkpoint or newest(run / "ckpt")
-    source = run / "ckpt" / checkpoint
-    if not (source / "meta.toml").exists():
-        raise ValueError(f"{source} is not a checkpoint")
+    if not (run / "ckpt" / checkpoint / "meta.toml").exists():
+        raise ValueError(f"{run / 'ckpt' / checkpoint} is not a checkpoint")
     env_args = {k: tuple(v) if isinstance(v, list) else v for k, v in spec.env_args.items()}
     env = make_env(spec.env, **env_args)
     try:
         with tempfile.TemporaryDirectory(prefix="reswm-evaluate-") as tmp:
             ckpt = pathlib.Path(tmp) / "ckpt"
-            shutil.copytree(source, ckpt / checkpoint)
-            (ckpt / "latest").write_text(checkpoint)
+            checkpoint = copy_checkpoint(run / "ckpt", checkpoint, ckpt, named)
             # After the run's overrides, so that it wins over their prefill.
             args = [*server_args(spec, ckpt, threads), "--set", f"train.prefill_steps={NO_TRAINING}"]
             with LocalServer(preset=spec.preset, args=tuple(args), log_path=pathlib.Path(tmp) / "server.log") \
