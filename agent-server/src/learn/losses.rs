@@ -95,6 +95,7 @@ pub fn world_model_loss(m: &ResWm, batch: &Batch, cfg: &TrainConfig) -> (Tensor,
 
     let valid = &batch.valid;
     let reward_pred = m.reward.forward(&Tensor::cat(&[&feat, &batch.input], -1)).squeeze_dim(-1);
+    let reward_fit = explained_variance(&reward_pred, &batch.reward, valid);
     let reward = (((reward_pred - &batch.reward).square() * 0.5) * valid).sum(Kind::Float)
         / valid.sum(Kind::Float).clamp_min(1.0);
 
@@ -107,10 +108,28 @@ pub fn world_model_loss(m: &ResWm, batch: &Batch, cfg: &TrainConfig) -> (Tensor,
     let mut terms = BTreeMap::new();
     terms.insert("wm/recon".into(), recon.double_value(&[]));
     terms.insert("wm/reward".into(), reward.double_value(&[]));
+    if let Some(fit) = reward_fit {
+        terms.insert("wm/reward_fit".into(), fit);
+    }
     terms.insert("wm/cont".into(), cont.double_value(&[]));
     terms.insert("wm/kl".into(), kl_value);
     terms.insert("wm/total".into(), total.double_value(&[]));
     (total, roll, terms)
+}
+
+/// The share of the targets' variance over valid steps that `pred` explains, `1 − SSE/SST`:
+/// 1 for exact predictions, 0 for the batch mean everywhere, below 0 for worse. A reward
+/// loss alone cannot say whether the head has learned when rewards come (sparse Atari
+/// rewards make its MSE about their variance either way). `None` where the targets are
+/// constant.
+pub fn explained_variance(pred: &Tensor, target: &Tensor, valid: &Tensor) -> Option<f64> {
+    tch::no_grad(|| {
+        let n = valid.sum(Kind::Float).clamp_min(1.0);
+        let mean = (target * valid).sum(Kind::Float) / n;
+        let sst = ((target - mean).square() * valid).sum(Kind::Float).double_value(&[]);
+        let sse = ((pred - target).square() * valid).sum(Kind::Float).double_value(&[]);
+        (sst > 0.0).then(|| 1.0 - sse / sst)
+    })
 }
 
 /// KL balancing with free nats: `β_dyn·max(F, KL[sg(q) ‖ p]) + β_rep·max(F, KL[q ‖ sg(p)])`,
@@ -455,6 +474,21 @@ mod tests {
 
     fn col(v: &[f32]) -> Tensor {
         Tensor::from_slice(v).view([-1, 1])
+    }
+
+    #[test]
+    fn explained_variance_by_hand() {
+        let target = Tensor::from_slice(&[0.0f32, 21.0, 0.0, 0.0, 5.0]).view([1, 5]);
+        let valid = Tensor::from_slice(&[1.0f32, 1.0, 1.0, 1.0, 0.0]).view([1, 5]);
+        let fit = |p: &[f32]| explained_variance(&Tensor::from_slice(p).view([1, 5]), &target, &valid).unwrap();
+        // Valid targets 0, 21, 0, 0: mean 5.25, SST = 3·5.25² + 15.75² = 330.75; the masked
+        // step's prediction never counts.
+        assert!((fit(&[0.0, 21.0, 0.0, 0.0, 99.0]) - 1.0).abs() < 1e-6);
+        assert!(fit(&[5.25, 5.25, 5.25, 5.25, -7.0]).abs() < 1e-6);
+        assert!((fit(&[0.0, 0.0, 0.0, 0.0, 5.0]) - (1.0 - 441.0 / 330.75)).abs() < 1e-5);
+        assert!((fit(&[1.0, 20.0, 1.0, 1.0, 0.0]) - (1.0 - 4.0 / 330.75)).abs() < 1e-5);
+        let flat = Tensor::from_slice(&[3.0f32; 5]).view([1, 5]);
+        assert_eq!(explained_variance(&flat, &flat, &valid), None);
     }
 
     #[test]
