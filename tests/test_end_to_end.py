@@ -37,6 +37,8 @@ def test_full_dmc_episode_from_pixels(client):
     status = wait_for_gradient_steps(client, 1, timeout=30)
     assert status.trainer_state == pb.TRAINING and status.gradient_steps > 0
     assert np.isfinite(status.losses["wm/total"])
+    # Swingup's rewards vary within a batch, so the reward head's fit is reported (1 at best).
+    assert status.losses["wm/reward_fit"] <= 1.0
 
 
 def test_full_atari_episode_with_discrete_actions(client):
