@@ -121,14 +121,14 @@ pub fn world_model_loss(m: &ResWm, batch: &Batch, cfg: &TrainConfig) -> (Tensor,
 /// 1 for exact predictions, 0 for the batch mean everywhere, below 0 for worse. A reward
 /// loss alone cannot say whether the head has learned when rewards come (sparse Atari
 /// rewards make its MSE about their variance either way). `None` where the targets are
-/// constant.
+/// constant (a variance under 1e-8, which float32 rounding alone can leave).
 pub fn explained_variance(pred: &Tensor, target: &Tensor, valid: &Tensor) -> Option<f64> {
     tch::no_grad(|| {
         let n = valid.sum(Kind::Float).clamp_min(1.0);
-        let mean = (target * valid).sum(Kind::Float) / n;
+        let mean = (target * valid).sum(Kind::Float) / &n;
         let sst = ((target - mean).square() * valid).sum(Kind::Float).double_value(&[]);
         let sse = ((pred - target).square() * valid).sum(Kind::Float).double_value(&[]);
-        (sst > 0.0).then(|| 1.0 - sse / sst)
+        (sst > 1e-8 * n.double_value(&[])).then(|| 1.0 - sse / sst)
     })
 }
 
@@ -489,6 +489,9 @@ mod tests {
         assert!((fit(&[1.0, 20.0, 1.0, 1.0, 0.0]) - (1.0 - 4.0 / 330.75)).abs() < 1e-5);
         let flat = Tensor::from_slice(&[3.0f32; 5]).view([1, 5]);
         assert_eq!(explained_variance(&flat, &flat, &valid), None);
+        // Seven rewards of 0.1 leave a float32 SST of ~4e-16, not 0: still constant.
+        let tenth = Tensor::from_slice(&[0.1f32; 7]).view([1, 7]);
+        assert_eq!(explained_variance(&(&tenth * 0.0), &tenth, &tenth.ones_like()), None);
     }
 
     #[test]
