@@ -154,6 +154,9 @@ impl SacLearner {
             let (transition, reward) = losses::latent_losses(&next_pred, &z_next, &reward_pred, &batch.reward);
             terms.insert("latent/transition".into(), transition.double_value(&[]));
             terms.insert("latent/reward".into(), reward.double_value(&[]));
+            if let Some(fit) = losses::explained_variance(&reward_pred, &batch.reward, &batch.reward.ones_like()) {
+                terms.insert("latent/reward_fit".into(), fit);
+            }
             critic += (transition + reward) * s.latent_weight;
         }
         ensure_finite(&terms, "critic")?;
@@ -351,6 +354,8 @@ mod tests {
         for k in ["latent/transition", "latent/reward"] {
             assert!(last[k] * 3.0 < first[k], "{k}: {} -> {}", first[k], last[k]);
         }
+        let fit = |t: &BTreeMap<String, f64>| t["latent/reward_fit"];
+        assert!(fit(&first) < 0.5 && fit(&last) > 0.9, "reward fit {} -> {}", fit(&first), fit(&last));
     }
 
     #[test]
