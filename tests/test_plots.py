@@ -7,7 +7,8 @@ import pytest
 from reswm_client import plots
 
 
-def write_run(root, env, variant, seed, evals, random=0.0, train=(), trace=(0, 1, 2), agent=None, env_args=None):
+def write_run(root, env, variant, seed, evals, random=0.0, train=(), trace=(0, 1, 2), agent=None, env_args=None,
+              losses=None):
     folder = root / env.replace("/", "-") / (f"{agent}-{variant}" if agent else variant) / f"seed{seed}"
     folder.mkdir(parents=True)
     spec = {"env": env, "variant": variant, "seed": seed, "env_args": env_args or {}} | ({"agent": agent} if agent else {})
@@ -17,7 +18,8 @@ def write_run(root, env, variant, seed, evals, random=0.0, train=(), trace=(0, 1
     for i, (steps, ret) in enumerate(evals):
         rows.append({"type": "eval", "agent_steps": steps, "env_steps": steps, "return_mean": ret,
                      "wall_s": 60.0 * i, "trace": list(trace), "mean_abs_change_mean": 1.0,
-                     "smoothness_mean": 0.5, "energy_mean": 3.0})
+                     "smoothness_mean": 0.5, "energy_mean": 3.0}
+                    | ({"losses": losses[i], "gradient_steps": 10 * i} if losses else {}))
     (folder / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
     (folder / "summary.json").write_text("{}")
 
@@ -125,3 +127,18 @@ def test_the_control_table_counts_sign_changes_and_saturation_of_the_final_trace
     section = (tmp_path / "report" / "table.md").read_text().split("### Control metrics")[1]
     row, = [line for line in section.splitlines() if line.startswith("| dmc/")]
     assert row.endswith("| 0.500 ± 0.500 | 0.750 ± 0.250 |")
+
+
+def test_the_losses_table_lists_the_named_terms_at_every_evaluation(tmp_path):
+    write_run(tmp_path, "atari/assault", "full", 1, [(0, 200.0), (1000, 250.0)],
+              losses=[{"wm/reward": 3.5}, {"wm/reward": 1.25, "wm/reward_fit": 0.125}])
+    write_run(tmp_path, "atari/assault", "full", 0, [(0, 100.0)], losses=[{"wm/reward": 4.0, "actor/entropy": 1.8}])
+    assert plots.main([str(tmp_path), "--losses", "wm/reward_fit,wm/reward"]) == 0
+    section = (tmp_path / "report" / "table.md").read_text().split("### Loss terms at each evaluation")[1]
+    rows = [line for line in section.splitlines() if line.startswith("| atari/")]
+    # Seeds in order, evaluations in order, the named terms alone, – where a row lacks one.
+    assert rows == ["| atari/assault | V4 full (ResWM) | 0 | 0 | 0 | 100.0 | – | 4.000 |",
+                    "| atari/assault | V4 full (ResWM) | 1 | 0 | 0 | 200.0 | – | 3.500 |",
+                    "| atari/assault | V4 full (ResWM) | 1 | 1000 | 10 | 250.0 | 0.125 | 1.250 |"]
+    assert plots.main([str(tmp_path)]) == 0
+    assert "### Loss terms" not in (tmp_path / "report" / "table.md").read_text()

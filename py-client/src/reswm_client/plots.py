@@ -1,13 +1,15 @@
 """Figures and tables from experiment run folders alone (no retraining).
 
     python -m reswm_client.plots runs/NAME [--out runs/NAME/report] [--budgets 25000,50000,100000] [--partial]
+        [--losses wm/reward,wm/reward_fit,actor/entropy]
 
 Writes curves-<env>.png (eval return against env steps and against wall-clock, mean
 and spread over seeds, every variant), traces-<env>.png (the action trace of each
 variant's last evaluation episode, first seed), and table.md (returns at fixed env-step
 budgets and at the end, beside the paper's where it gives them, and control metrics,
 mean ± std over seeds, with how often the traced episode's action changes sign or saturates).
-With --partial, runs still going count too, up to where they are.
+With --partial, runs still going count too, up to where they are. With --losses, table.md also
+lists those Status loss terms at every evaluation of every run.
 """
 from __future__ import annotations
 
@@ -285,7 +287,24 @@ def ablation_order(runs: dict, last: int = 3) -> list[str]:
             "| the paper's? |", "|---|---|---|---|---|", *lines, ""]
 
 
-def table(runs: dict, budgets: list[int] = ()) -> str:
+def losses_table(runs: dict, keys: list[str]) -> list[str]:
+    """The named loss terms as Status gave them at each evaluation (the latest gradient
+    step's batch, so one batch's noise), per run: what a reader checks a diagnosis against."""
+    lines = ["### Loss terms at each evaluation (Status at the evaluation: the latest gradient step's batch)",
+             "", "| task | variant | seed | env steps | gradient steps | return | " + " | ".join(keys) + " |",
+             "|---|---|---:|---:|---:|---:|" + "---:|" * len(keys)]
+    for env in sorted(runs):
+        for v in _variants(runs[env]):
+            for run in sorted(runs[env][v], key=lambda r: r["spec"]["seed"]):
+                for e in run["evals"]:
+                    losses = e.get("losses", {})
+                    cells = [f"{losses[k]:.3f}" if k in losses else "–" for k in keys]
+                    lines.append(f"| {env} | {ORDER.get(v, v)} | {run['spec']['seed']} | {e['env_steps']} | "
+                                 f"{e.get('gradient_steps', '–')} | {e['return_mean']:.1f} | " + " | ".join(cells) + " |")
+    return lines + [""]
+
+
+def table(runs: dict, budgets: list[int] = (), losses: list[str] = ()) -> str:
     envs = sorted(runs)
     variants = _variants({v for e in envs for v in runs[e]})
     lines = budget_table(runs, list(budgets)) if budgets else []
@@ -314,6 +333,8 @@ def table(runs: dict, budgets: list[int] = ()) -> str:
                          f"{_stat([x['smoothness_mean'] for x in last], 3)} | {_stat([x['energy_mean'] for x in last])} | "
                          f"{_stat([sign_changes(x['trace']) for x in last], 3)} | "
                          f"{_stat([saturation(x['trace']) for x in last], 3)} |")
+    if losses:
+        lines += ["", *losses_table(runs, list(losses))]
     return "\n".join(lines) + "\n"
 
 
@@ -324,6 +345,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", help="where to write (default: ROOT/report)")
     p.add_argument("--budgets", default="25000,50000,100000", help="env steps, comma-separated")
     p.add_argument("--partial", action="store_true", help="runs still going count too, up to where they are")
+    p.add_argument("--losses", default="", help="Status loss terms to list at each evaluation, comma-separated")
     args = p.parse_args(argv)
     root = pathlib.Path(args.root)
     out = pathlib.Path(args.out) if args.out else root / "report"
@@ -335,7 +357,7 @@ def main(argv: list[str] | None = None) -> int:
         slug = env.replace("/", "-").replace(" ", "_")
         curves(env, by_variant, out / f"curves-{slug}.png")
         traces(env, by_variant, out / f"traces-{slug}.png")
-    text = table(runs, [int(b) for b in args.budgets.split(",") if b])
+    text = table(runs, [int(b) for b in args.budgets.split(",") if b], [k for k in args.losses.split(",") if k])
     (out / "table.md").write_text(text)
     print(text)
     print(f"figures and table in {out}")
