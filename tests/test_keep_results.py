@@ -40,6 +40,17 @@ def test_keeps_small_files_never_replaces_a_finished_or_further_run_and_restores
     assert "seed0 is unfinished; keeping the finished run" in out.stderr
     assert (results / "env" / "full" / "seed0" / "metrics.jsonl").read_text() == "done\n"
 
+    # A finished run extended to more --steps goes on from its kept lines: it replaces the kept
+    # one, which is no longer finished (restoring it would make a sweep think it done).
+    _run_folder(runs / "env" / "full" / "seed2", "r\ne\n", finished=True)
+    keep("x")
+    (runs / "env" / "full" / "seed2" / "summary.json").unlink()
+    (runs / "env" / "full" / "seed2" / "metrics.jsonl").write_text("r\ne\nmore\n")
+    out = keep("x")
+    assert "seed2 goes on from the finished run kept" in out.stderr
+    assert (results / "env" / "full" / "seed2" / "metrics.jsonl").read_text() == "r\ne\nmore\n"
+    assert not (results / "env" / "full" / "seed2" / "summary.json").exists()
+
     # seed1 started again from zero (a fresh machine) does not replace the further run kept, until it passes it.
     shutil.rmtree(runs / "env" / "full" / "seed1")
     _run_folder(runs / "env" / "full" / "seed1", "a\n", finished=False)
