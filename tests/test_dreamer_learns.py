@@ -1,0 +1,103 @@
+"""The world-model agent against the real server: at the tiny size it learns two small tasks
+within a minute, one with continuous actions and one with discrete (Atari's kind)."""
+import time
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium import spaces
+from gymnasium.utils.env_checker import check_env
+
+from reswm_client import AgentClient
+from reswm_client.driver import Driver
+
+
+class Follow(gym.Env):
+    """A target x in [-1, 1] drifts as a random walk; the reward is 1 - |a - x| / 2. The
+    observation is [x, a_{t-1}]: what the last action was is in view, as a body's pose is in
+    a frame, so a model conditioned on δa alone can know a_t. Acting at random earns ~2/3 a step."""
+
+    def __init__(self, steps=20):
+        self.observation_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
+        self.action_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
+        self.steps = steps
+
+    def _obs(self):
+        return np.array([self.x, self.prev], np.float32)
+
+    def reset(self, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t, self.x, self.prev = 0, float(self.np_random.uniform(-1, 1)), 0.0
+        return self._obs(), {}
+
+    def step(self, action):
+        self.prev = float(np.asarray(action).reshape(-1)[0])
+        reward = 1 - abs(self.prev - self.x) / 2
+        self.t += 1
+        self.x = float(np.clip(self.x + self.np_random.normal(0, 0.3), -1, 1))
+        return self._obs(), reward, False, self.t >= self.steps, {}
+
+
+class Match(gym.Env):
+    """A target among n drawn afresh every step; the reward is 1 when the action is the
+    target. The observation is [onehot(target), onehot(a_{t-1})]. At random: 1/n a step."""
+
+    def __init__(self, n=3, steps=20):
+        self.n, self.steps = n, steps
+        self.observation_space = spaces.Box(0.0, 1.0, (2 * n,), np.float32)
+        self.action_space = spaces.Discrete(n)
+
+    def _obs(self):
+        obs = np.zeros(2 * self.n, np.float32)
+        obs[self.target] = 1.0
+        if self.prev is not None:
+            obs[self.n + self.prev] = 1.0
+        return obs
+
+    def reset(self, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t, self.prev = 0, None
+        self.target = int(self.np_random.integers(self.n))
+        return self._obs(), {}
+
+    def step(self, action):
+        self.prev = int(action)
+        reward = float(self.prev == self.target)
+        self.t += 1
+        self.target = int(self.np_random.integers(self.n))
+        return self._obs(), reward, False, self.t >= self.steps, {}
+
+
+@pytest.mark.parametrize("env", [Follow, Match])
+def test_the_toy_tasks_are_gymnasium_envs(env):
+    check_env(env(), skip_render_check=True)
+
+
+def returns(client, env, episodes, eval, seed, wait=False):
+    session = client.open_session(env.observation_space, env.action_space, eval=eval)
+    driver, out = Driver(env, session), []
+    driver.on_episode(lambda ep: out.append(ep.ret))
+    driver.reset(seed=seed)
+    for _ in range(episodes):
+        driver(episodes=1)
+        while wait and client.status().trainer_behind:  # hold the train ratio
+            time.sleep(0.01)
+    return out
+
+
+@pytest.mark.parametrize("env,variant", [(Follow, "full"), (Match, "full"), (Match, "absolute")])
+def test_the_world_model_agent_improves_its_return(server_factory, env, variant):
+    # Train ratio 32 (4x the tiny preset's): ~2500 gradient steps in 150 episodes.
+    server = server_factory(args=["--variant", variant, "--set", "train.train_ratio=32",
+                                  "--set", "train.prefill_steps=200"])
+    env = env()
+    with AgentClient(server.address, timeout=30) as c:
+        trained = returns(c, env, 150, eval=False, seed=0, wait=True)
+        final = returns(c, env, 10, eval=True, seed=1)
+        st = c.status()
+    # The first 10 episodes are the prefill's random actions (README, Learning: how far above
+    # them the trained agent ends, and that with the actor's learning rate at 0 it does not).
+    random = np.mean(trained[:10])
+    assert st.gradient_steps > 2000
+    assert np.mean(final) > random + 3.0, (type(env).__name__, variant, random, np.mean(final), dict(st.losses))
+    assert (st.losses["actor/regularizer"] > 0) == (variant == "full")
