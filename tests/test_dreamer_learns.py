@@ -85,7 +85,21 @@ def returns(client, env, episodes, eval, seed, wait=False):
     return out
 
 
-@pytest.mark.parametrize("env,variant", [(Follow, "full"), (Match, "full"), (Match, "absolute")])
+def held(env, action, episodes, seed):
+    """Returns of holding one action throughout: on Follow, holding 0 beats acting at random
+    (the target is near the middle more often than a random action is near it)."""
+    out = []
+    for i in range(episodes):
+        env.reset(seed=seed + i)
+        total, done = 0.0, False
+        while not done:
+            _, reward, terminated, truncated, _ = env.step(action)
+            total, done = total + reward, terminated or truncated
+        out.append(total)
+    return out
+
+
+@pytest.mark.parametrize("env,variant", [(Follow, "full"), (Match, "full"), (Match, "absolute"), (Match, "plain")])
 def test_the_world_model_agent_improves_its_return(server_factory, env, variant):
     # Train ratio 32 (4x the tiny preset's): ~2500 gradient steps in 150 episodes.
     server = server_factory(args=["--variant", variant, "--set", "train.train_ratio=32",
@@ -95,9 +109,13 @@ def test_the_world_model_agent_improves_its_return(server_factory, env, variant)
         trained = returns(c, env, 150, eval=False, seed=0, wait=True)
         final = returns(c, env, 10, eval=True, seed=1)
         st = c.status()
-    # The first 10 episodes are the prefill's random actions (README, Learning: how far above
-    # them the trained agent ends, and that with the actor's learning rate at 0 it does not).
-    random = np.mean(trained[:10])
+    # The bar: the better of the prefill's random actions (the first 10 episodes) and holding
+    # one action, 0 (on Follow the middle, which an untrained actor's mode can come near).
+    # README, Learning: how far above it the trained agent ends, and that with the actor's
+    # learning rate at 0 it stays below.
+    hold = np.zeros(1, np.float32) if isinstance(env, Follow) else 0
+    bar = max(np.mean(trained[:10]), np.mean(held(env, hold, 10, seed=1)))
     assert st.gradient_steps > 2000
-    assert np.mean(final) > random + 3.0, (type(env).__name__, variant, random, np.mean(final), dict(st.losses))
+    margin = 1.5 if isinstance(env, Follow) else 3.0
+    assert np.mean(final) > bar + margin, (type(env).__name__, variant, bar, np.mean(final), dict(st.losses))
     assert (st.losses["actor/regularizer"] > 0) == (variant == "full")
