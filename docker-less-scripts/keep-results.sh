@@ -10,9 +10,9 @@
 # run's). An unfinished run never replaces a finished one kept, nor an unfinished one kept
 # that got further (more lines of metrics), except where it goes on from the finished one
 # (a run extended to more --steps: the kept metrics are the start of its own, byte for
-# byte); the finished run's summary.json then goes, as it went from runs/. Restored: only finished
-# runs, and only where runs/NAME lacks the folder: an unfinished run has no checkpoint in
-# the results, so the sweep must run it from zero.
+# byte); the finished run's summary.json then goes, as it went from runs/. Restored: only
+# finished runs, and only where runs/NAME lacks the folder: an unfinished run has no
+# checkpoint in the results, so the sweep must run it from zero.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
