@@ -54,3 +54,17 @@ def wait_for_gradient_steps(client, n, timeout=60.0):
     while client.status().gradient_steps < n and time.monotonic() < deadline:
         time.sleep(0.05)
     return client.status()
+
+
+def episode_returns(client, env, episodes, eval, seed, wait=False):
+    """The returns of ``episodes`` episodes in a new session; with ``wait``, each episode end
+    waits while the trainer is behind, so the train ratio holds however slow the machine."""
+    session = client.open_session(env.observation_space, env.action_space, eval=eval)
+    driver, out = Driver(env, session), []
+    driver.on_episode(lambda ep: out.append(ep.ret))
+    driver.reset(seed=seed)
+    for _ in range(episodes):
+        driver(episodes=1)
+        while wait and client.status().trainer_behind:
+            time.sleep(0.01)
+    return out

@@ -1,15 +1,13 @@
 """The world-model agent against the real server: at the tiny size it learns two small tasks
 within a minute, one with continuous actions and one with discrete (Atari's kind)."""
-import time
-
 import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium import spaces
 from gymnasium.utils.env_checker import check_env
 
+from helpers import episode_returns
 from reswm_client import AgentClient
-from reswm_client.driver import Driver
 
 
 class Follow(gym.Env):
@@ -73,18 +71,6 @@ def test_the_toy_tasks_are_gymnasium_envs(env):
     check_env(env(), skip_render_check=True)
 
 
-def returns(client, env, episodes, eval, seed, wait=False):
-    session = client.open_session(env.observation_space, env.action_space, eval=eval)
-    driver, out = Driver(env, session), []
-    driver.on_episode(lambda ep: out.append(ep.ret))
-    driver.reset(seed=seed)
-    for _ in range(episodes):
-        driver(episodes=1)
-        while wait and client.status().trainer_behind:  # hold the train ratio
-            time.sleep(0.01)
-    return out
-
-
 def held(env, action, episodes, seed):
     """Returns of holding one action throughout: on Follow, holding 0 beats acting at random
     (the target is near the middle more often than a random action is near it)."""
@@ -106,8 +92,8 @@ def test_the_world_model_agent_improves_its_return(server_factory, env, variant)
                                   "--set", "train.prefill_steps=200"])
     env = env()
     with AgentClient(server.address, timeout=30) as c:
-        trained = returns(c, env, 150, eval=False, seed=0, wait=True)
-        final = returns(c, env, 10, eval=True, seed=1)
+        trained = episode_returns(c, env, 150, eval=False, seed=0, wait=True)
+        final = episode_returns(c, env, 10, eval=True, seed=1)
         st = c.status()
     # The bar: the better of the prefill's random actions (the first 10 episodes) and holding
     # one action, 0 (on Follow the middle, which an untrained actor's mode can come near).

@@ -1,6 +1,5 @@
 """The model-free plug-in agents (sac, rad, deepmdp), without and with the ResWM module,
 against the real server: each learns a small pixel task within seconds at the tiny size."""
-import time
 import tomllib
 
 import grpc
@@ -10,8 +9,8 @@ import pytest
 from gymnasium import spaces
 from gymnasium.utils.env_checker import check_env
 
+from helpers import episode_returns
 from reswm_client import AgentClient
-from reswm_client.driver import Driver
 
 
 class Brightness(gym.Env):
@@ -43,18 +42,6 @@ def test_the_toy_task_is_a_gymnasium_env():
     check_env(Brightness(), skip_render_check=True)
 
 
-def returns(client, env, episodes, eval, seed, wait=False):
-    session = client.open_session(env.observation_space, env.action_space, eval=eval)
-    driver, out = Driver(env, session), []
-    driver.on_episode(lambda ep: out.append(ep.ret))
-    driver.reset(seed=seed)
-    for _ in range(episodes):
-        driver(episodes=1)
-        while wait and client.status().trainer_behind:  # hold the train ratio
-            time.sleep(0.01)
-    return out
-
-
 @pytest.mark.parametrize("agent,variant,side,extra", [
     ("sac", "absolute", 16, []), ("sac", "full", 16, []), ("rad", "full", 20, []), ("deepmdp", "absolute", 16, []),
     ("rad", "full", 20, ["--set", "model.shared_odl_encoder=true"]),  # the ODL with f' = f
@@ -69,8 +56,8 @@ def test_each_plug_in_agent_improves_its_return(server_factory, agent, variant, 
         assert (st.agent, st.variant) == (agent, variant)
         # Each agent's encoder head as its authors' code builds it: no tanh after RAD's LayerNorm.
         assert tomllib.loads(st.config_toml)["sac"]["head_tanh"] == (agent != "rad")
-        trained = returns(c, env, 300, eval=False, seed=0, wait=True)
-        final = returns(c, env, 10, eval=True, seed=1)
+        trained = episode_returns(c, env, 300, eval=False, seed=0, wait=True)
+        final = episode_returns(c, env, 10, eval=True, seed=1)
         st = c.status()
     # The first 10 episodes are the prefill's random actions.
     random = np.mean(trained[:10])
@@ -102,7 +89,7 @@ def test_attention_maps_are_drawn_from_a_checkpoint_and_its_runs_frames(server_f
     server = server_factory(args=["--agent", agent, "--checkpoint-dir", str(ckpt), "--set", "train.prefill_steps=20"])
     env = Brightness(side)
     with AgentClient(server.address, timeout=30) as c:
-        returns(c, env, 4, eval=False, seed=0)
+        episode_returns(c, env, 4, eval=False, seed=0)
         c.save_checkpoint()
     server.stop()
     run = attention.maps_of(str(ckpt), count=5)
