@@ -1,5 +1,7 @@
 """The world-model agent against the real server: at the tiny size it learns two small tasks
 within a minute, one with continuous actions and one with discrete (Atari's kind)."""
+import subprocess
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -8,6 +10,7 @@ from gymnasium.utils.env_checker import check_env
 
 from helpers import episode_returns
 from reswm_client import AgentClient
+from reswm_client.server import default_binary
 
 
 class Follow(gym.Env):
@@ -85,16 +88,25 @@ def held(env, action, episodes, seed):
     return out
 
 
+def action_values(ckpt):
+    """The first row of ``action-values`` on a checkpoint dir, by column name."""
+    binary = default_binary().with_name("action-values")
+    out = subprocess.run([str(binary), "--checkpoint", str(ckpt)], check=True, capture_output=True, text=True).stdout
+    head, _, row = [line.strip("|").split("|") for line in out.splitlines()[:3]]
+    return {k.strip(): float(v) for k, v in zip(head, row, strict=True)}
+
+
 @pytest.mark.parametrize("env,variant", [(Follow, "full"), (Match, "full"), (Match, "absolute"), (Match, "plain")])
-def test_the_world_model_agent_improves_its_return(server_factory, env, variant):
+def test_the_world_model_agent_improves_its_return(server_factory, tmp_path, env, variant):
     # Train ratio 32 (4x the tiny preset's): ~2500 gradient steps in 150 episodes.
     server = server_factory(args=["--variant", variant, "--set", "train.train_ratio=32",
-                                  "--set", "train.prefill_steps=200"])
+                                  "--set", "train.prefill_steps=200", "--checkpoint-dir", str(tmp_path / "ckpt")])
     env = env()
     with AgentClient(server.address, timeout=30) as c:
         trained = episode_returns(c, env, 150, eval=False, seed=0, wait=True)
         final = episode_returns(c, env, 10, eval=True, seed=1)
         st = c.status()
+        c.save_checkpoint()
     # The bar: the better of the prefill's random actions (the first 10 episodes) and holding
     # one action, 0 (on Follow the middle, which an untrained actor's mode can come near).
     # README, Learning: how far above it the trained agent ends, and that with the actor's
@@ -105,3 +117,9 @@ def test_the_world_model_agent_improves_its_return(server_factory, env, variant)
     margin = 1.5 if isinstance(env, Follow) else 3.0
     assert np.mean(final) > bar + margin, (type(env).__name__, variant, bar, np.mean(final), dict(st.losses))
     assert (st.losses["actor/regularizer"] > 0) == (variant == "full")
+    if isinstance(env, Match):
+        # What the model says the actions are worth (the action-values command): the target's
+        # reward makes them differ by more than one rollout's noise, and the actor favours the best.
+        v = action_values(tmp_path / "ckpt")
+        # (README, Learning: the values measured; an untrained actor gives each action 1/3.)
+        assert v["range"] > v["noise"] and v["gain"] > 0.05 and v["π(best)"] > v["π(worst)"] + 0.3, v

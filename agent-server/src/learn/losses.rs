@@ -251,6 +251,29 @@ pub struct BehaviorLosses {
     pub terms: BTreeMap<String, f64>,
 }
 
+/// What the model predicts along an imagined rollout, each [H, N] (`target_v` [H+1, N]).
+pub struct Returns {
+    pub reward: Tensor,
+    /// γ·c(s_{k+1}).
+    pub discount: Tensor,
+    /// v'(s_k, a_{k−1}), the slow critic.
+    pub target_v: Tensor,
+    /// R_k, the λ-returns.
+    pub returns: Tensor,
+}
+
+/// The λ-returns of a rollout: `feat` [H+1, N, F] s_0 … s_H, `input` [H, N, U] u_k and
+/// `prev_action` [H+1, N, A] a_{k−1} beside s_k.
+pub fn imagined_returns(m: &ResWm, feat: &Tensor, input: &Tensor, prev_action: &Tensor, cfg: &TrainConfig) -> Returns {
+    let h = input.size()[0];
+    let reward = m.reward.forward(&Tensor::cat(&[&feat.narrow(0, 0, h), input], -1)).squeeze_dim(-1);
+    let discount = m.cont.forward(&feat.narrow(0, 1, h)).squeeze_dim(-1).sigmoid() * cfg.gamma;
+    let seen = m.actor.seen(prev_action);
+    let target_v = m.critic_target.forward(&Tensor::cat(&[feat, &seen], -1)).squeeze_dim(-1);
+    let returns = lambda_return(&reward, &target_v, &discount, cfg.lambda);
+    Returns { reward, discount, target_v, returns }
+}
+
 /// Actor and critic losses on an imagined rollout.
 pub fn behavior_losses(
     m: &ResWm,
@@ -261,12 +284,9 @@ pub fn behavior_losses(
 ) -> BehaviorLosses {
     let h = imag.residual.size()[0];
     let feat_now = imag.feat.narrow(0, 0, h);
-    let feat_next = imag.feat.narrow(0, 1, h);
-    let reward = m.reward.forward(&Tensor::cat(&[&feat_now, &imag.input], -1)).squeeze_dim(-1);
-    let discount = m.cont.forward(&feat_next).squeeze_dim(-1).sigmoid() * cfg.gamma;
     let seen = m.actor.seen(&imag.prev_action);
-    let target_v = m.critic_target.forward(&Tensor::cat(&[&imag.feat, &seen], -1)).squeeze_dim(-1);
-    let returns = lambda_return(&reward, &target_v, &discount, cfg.lambda);
+    let Returns { reward, discount, target_v, returns } =
+        imagined_returns(m, &imag.feat, &imag.input, &imag.prev_action, cfg);
     // w_k = c_0 · Π_{j<k} γ·c_{j+1}: the chain starts with the start state's own flag
     // (DreamerV2 and V3 do the same), so a rollout from a terminal state weighs nothing.
     let weight = {

@@ -1,5 +1,6 @@
 //! Learning: the replay store, the losses, the optimiser, the train-ratio limiter and
 //! the trainer thread.
+pub mod action_values;
 pub mod augment;
 pub mod imagine;
 pub mod learner;

@@ -41,6 +41,11 @@ impl State {
         self.map(|t| t.narrow(0, i, 1))
     }
 
+    /// The batch rows `index` [K] names, as a batch of K.
+    pub fn rows(&self, index: &Tensor) -> State {
+        self.map(|t| t.index_select(0, index))
+    }
+
     /// Concatenates batches along the batch dimension.
     pub fn cat(states: &[State]) -> State {
         let part = |f: fn(&State) -> &Tensor| Tensor::cat(&states.iter().map(f).collect::<Vec<_>>(), 0);

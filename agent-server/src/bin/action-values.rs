@@ -1,0 +1,140 @@
+//! What a Dreamer checkpoint's world model says each discrete action is worth
+//! (`learn/action_values.rs`), from the posterior states of its run's newest stored
+//! episodes: one row per checkpoint, in units of the return scale S that divides the
+//! actor's advantages. A range well under the noise means the imagined returns barely
+//! depend on the action, so REINFORCE has little to climb.
+//!
+//!   cargo run --release -p agent-server --bin action-values -- --checkpoint RUN/ckpt --all
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use anyhow::{bail, Context, Result};
+use clap::Parser;
+
+use agent_server::checkpoint::{self, Saved};
+use agent_server::config::AgentKind;
+use agent_server::learn::action_values::{action_values, summarize, Summary};
+use agent_server::learn::learner::DreamerLearner;
+use agent_server::learn::losses::observe;
+use agent_server::learn::replay::assemble;
+use agent_server::learn::replay::log::ReplayLog;
+use agent_server::learn::trainer::Run;
+use agent_server::spec::ActionSpace;
+
+#[derive(Parser)]
+#[command(about = "What a Dreamer checkpoint's world model says each discrete action is worth")]
+struct Args {
+    /// A checkpoint folder (ckpt-N), or a --checkpoint-dir (its latest; with --all, every
+    /// checkpoint in it).
+    #[arg(long)]
+    checkpoint: PathBuf,
+    #[arg(long)]
+    all: bool,
+    /// The replay log to take states from (default: the checkpoint dir's replay).
+    #[arg(long)]
+    replay: Option<PathBuf>,
+    /// How many of the newest stored episodes give start states.
+    #[arg(long, default_value_t = 4)]
+    episodes: usize,
+    /// Rollouts per start state and action.
+    #[arg(long, default_value_t = 4)]
+    seeds: i64,
+}
+
+fn main() {
+    if let Err(err) = run() {
+        eprintln!("action-values: error: {err:#}");
+        std::process::exit(1);
+    }
+}
+
+/// The checkpoints to read, oldest first, and the folder that holds them.
+fn checkpoints(path: &Path, all: bool) -> Result<(Vec<PathBuf>, PathBuf)> {
+    if checkpoint::latest(path)?.is_none() {
+        let dir = path.parent().context("a checkpoint folder has a parent")?;
+        return Ok((vec![path.to_path_buf()], dir.into()));
+    }
+    let mut found: Vec<PathBuf> = if all {
+        std::fs::read_dir(path)?
+            .flatten()
+            .map(|e| e.path())
+            .filter(|p| {
+                let name = p.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
+                name.starts_with("ckpt-") && p.join("meta.toml").is_file()
+            })
+            .collect()
+    } else {
+        checkpoint::latest(path)?.into_iter().collect()
+    };
+    found.sort();
+    Ok((found, path.to_path_buf()))
+}
+
+fn run() -> Result<()> {
+    let args = Args::parse();
+    let (paths, dir) = checkpoints(&args.checkpoint, args.all)?;
+    let replay = args.replay.clone().unwrap_or_else(|| dir.join("replay"));
+    let loaded = ReplayLog::read(&replay).with_context(|| format!("reading {}", replay.display()))?;
+    let episodes: Vec<_> = loaded.episodes.iter().rev().take(args.episodes).cloned().map(Arc::new).collect();
+    if episodes.is_empty() {
+        bail!("{} holds no stored episode", replay.display());
+    }
+    let mut actions = None;
+    println!("| gradient steps | start states | S | range | noise | gain | π(best) | π(worst) | 1/n |");
+    println!("|---|---|---|---|---|---|---|---|---|");
+    let mut per_action = vec![];
+    for path in &paths {
+        let saved = Saved::open(path)?;
+        let cfg = saved.config.clone();
+        let ActionSpace::Discrete { n } = saved.meta.spec.action else {
+            bail!("action values are of discrete actions; {} acts in a box", path.display());
+        };
+        if cfg.agent != AgentKind::Dreamer {
+            bail!("action values are of the world model; {} is of agent {}", path.display(), cfg.agent.name());
+        }
+        actions.get_or_insert(n);
+        let run = Run::<DreamerLearner>::restore(path, &cfg)?;
+        let len = cfg.train.seq_len as usize;
+        let picks: Vec<_> = episodes
+            .iter()
+            .flat_map(|ep| (0..ep.len().saturating_sub(len) + 1).step_by(len).map(move |s| (ep.clone(), s)))
+            .filter(|(ep, s)| s + len <= ep.len())
+            .collect();
+        if picks.is_empty() {
+            bail!("the newest episodes are shorter than a window ({len} steps)");
+        }
+        let (states, s): (i64, Summary) = tch::no_grad(|| -> Result<_> {
+            tch::manual_seed(0);
+            let m = &run.learner.model;
+            let batch = assemble(&picks, len, &saved.meta.spec, tch::Device::Cpu);
+            let roll = observe(m, &batch);
+            let keep = (batch.valid.flatten(0, 1) * batch.cont.flatten(0, 1)).gt(0.5).nonzero().squeeze_dim(-1);
+            let start = roll.post.flatten_batch().rows(&keep);
+            let prev = batch.prev_action.flatten(0, 1).index_select(0, &keep);
+            let v = action_values(m, &start, &prev, &cfg.train, args.seeds)?;
+            Ok((keep.size()[0], summarize(&v, run.learner.norm.scale())))
+        })?;
+        println!(
+            "| {} | {} | {:.2} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} |",
+            saved.meta.gradient_steps,
+            states,
+            run.learner.norm.scale(),
+            s.range,
+            s.noise,
+            s.gain,
+            s.p_best,
+            s.p_worst,
+            1.0 / n as f64
+        );
+        per_action.push((saved.meta.gradient_steps, s.per_action));
+    }
+    let n = actions.unwrap_or(0);
+    println!("\nPer action: mean of Q̄_i − mean_j Q̄_j (in S) / mean π_i\n");
+    println!("| gradient steps |{}", (0..n).map(|i| format!(" {i} |")).collect::<String>());
+    println!("|---|{}", "---|".repeat(n as usize));
+    for (steps, row) in per_action {
+        let cells: String = row.iter().map(|(q, p)| format!(" {q:+.3} / {p:.3} |")).collect();
+        println!("| {steps} |{cells}");
+    }
+    Ok(())
+}
