@@ -178,15 +178,7 @@ mod tests {
                     actions.extend(onehot);
                     rewards.push(if a == 2 { 1.0 } else { 0.0 });
                 }
-                let ep = Episode {
-                    obs: Frames::F32(obs),
-                    inputs: actions.clone(),
-                    actions,
-                    rewards,
-                    terminated: false,
-                    truncated: true,
-                    carried: None,
-                };
+                let ep = Episode::truncated(Frames::F32(obs), actions, rewards);
                 (std::sync::Arc::new(ep), 0)
             })
             .collect();

@@ -142,15 +142,7 @@ pub(crate) mod tests {
                     rewards.push(x[0]);
                     obs.extend(x);
                 }
-                let ep = Episode {
-                    obs: Frames::F32(obs),
-                    inputs: actions.clone(),
-                    actions,
-                    rewards,
-                    terminated: false,
-                    truncated: true,
-                    carried: None,
-                };
+                let ep = Episode::truncated(Frames::F32(obs), actions, rewards);
                 (std::sync::Arc::new(ep), 0)
             })
             .collect();
@@ -209,15 +201,7 @@ pub(crate) mod tests {
                         x = (0.8 * x + 0.2 * (a + 1.0) / 2.0).clamp(0.0, 1.0);
                     }
                 }
-                let ep = Episode {
-                    obs: Frames::U8(obs),
-                    inputs: actions.clone(),
-                    actions,
-                    rewards: vec![0.0; 8],
-                    terminated: false,
-                    truncated: true,
-                    carried: None,
-                };
+                let ep = Episode::truncated(Frames::U8(obs), actions, vec![0.0; 8]);
                 (std::sync::Arc::new(ep), 0)
             })
             .collect();

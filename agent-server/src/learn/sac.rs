@@ -251,15 +251,7 @@ mod tests {
                     rewards.push(level);
                     obs.extend(std::iter::repeat_n(((level + 1.0) * 127.0) as u8, px));
                 }
-                let ep = Episode {
-                    obs: Frames::U8(obs),
-                    inputs: actions.clone(),
-                    actions,
-                    rewards,
-                    terminated: false,
-                    truncated: true,
-                    carried: None,
-                };
+                let ep = Episode::truncated(Frames::U8(obs), actions, rewards);
                 (Arc::new(ep), (uniform().abs() * (len - 1) as f32) as usize)
             })
             .collect();

@@ -38,6 +38,13 @@ impl Carried {
 }
 
 impl Episode {
+    /// A truncated episode at its real start whose transition inputs are its actions (as
+    /// `absolute` stores them): the tests' hand-made data.
+    #[cfg(test)]
+    pub fn truncated(obs: Frames, actions: Vec<f32>, rewards: Vec<f32>) -> Self {
+        Episode { obs, inputs: actions.clone(), actions, rewards, terminated: false, truncated: true, carried: None }
+    }
+
     pub fn len(&self) -> usize {
         self.rewards.len()
     }
