@@ -34,10 +34,10 @@ struct Args {
     #[arg(long)]
     replay: Option<PathBuf>,
     /// How many of the newest stored episodes give start states.
-    #[arg(long, default_value_t = 4)]
-    episodes: usize,
+    #[arg(long, default_value_t = 4, value_parser = clap::value_parser!(u32).range(1..))]
+    episodes: u32,
     /// Rollouts per start state and action.
-    #[arg(long, default_value_t = 4)]
+    #[arg(long, default_value_t = 4, value_parser = clap::value_parser!(i64).range(1..))]
     seeds: i64,
 }
 
@@ -51,6 +51,9 @@ fn main() {
 /// The checkpoints to read, oldest first, and the folder that holds them.
 fn checkpoints(path: &Path, all: bool) -> Result<(Vec<PathBuf>, PathBuf)> {
     if checkpoint::latest(path)?.is_none() {
+        if !path.join("meta.toml").is_file() {
+            bail!("{} is neither a checkpoint folder (ckpt-N) nor a checkpoint dir", path.display());
+        }
         let dir = path.parent().context("a checkpoint folder has a parent")?;
         return Ok((vec![path.to_path_buf()], dir.into()));
     }
@@ -75,7 +78,7 @@ fn run() -> Result<()> {
     let (paths, dir) = checkpoints(&args.checkpoint, args.all)?;
     let replay = args.replay.clone().unwrap_or_else(|| dir.join("replay"));
     let loaded = ReplayLog::read(&replay).with_context(|| format!("reading {}", replay.display()))?;
-    let episodes: Vec<_> = loaded.episodes.iter().rev().take(args.episodes).cloned().map(Arc::new).collect();
+    let episodes: Vec<_> = loaded.episodes.iter().rev().take(args.episodes as usize).cloned().map(Arc::new).collect();
     if episodes.is_empty() {
         bail!("{} holds no stored episode", replay.display());
     }
@@ -109,6 +112,9 @@ fn run() -> Result<()> {
             let batch = assemble(&picks, len, &saved.meta.spec, tch::Device::Cpu);
             let roll = observe(m, &batch);
             let keep = (batch.valid.flatten(0, 1) * batch.cont.flatten(0, 1)).gt(0.5).nonzero().squeeze_dim(-1);
+            if keep.size()[0] == 0 {
+                bail!("the newest episodes have no state that continues to start from");
+            }
             let start = roll.post.flatten_batch().rows(&keep);
             let prev = batch.prev_action.flatten(0, 1).index_select(0, &keep);
             let v = action_values(m, &start, &prev, &cfg.train, args.seeds)?;
