@@ -69,7 +69,36 @@ class Match(gym.Env):
         return self._obs(), reward, False, self.t >= self.steps, {}
 
 
-@pytest.mark.parametrize("env", [Follow, Match])
+class Hold(gym.Env):
+    """A target among n that persists (redrawn with probability 0.2 a step); the reward is 1
+    when the action is the target. The observation is onehot(target) alone: unlike Match, the
+    last action is not in view, so the model must know it from its own inputs."""
+
+    def __init__(self, n=3, steps=20):
+        self.n, self.steps = n, steps
+        self.observation_space = spaces.Box(0.0, 1.0, (n,), np.float32)
+        self.action_space = spaces.Discrete(n)
+
+    def _obs(self):
+        obs = np.zeros(self.n, np.float32)
+        obs[self.target] = 1.0
+        return obs
+
+    def reset(self, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        self.target = int(self.np_random.integers(self.n))
+        return self._obs(), {}
+
+    def step(self, action):
+        reward = float(int(action) == self.target)
+        self.t += 1
+        if self.np_random.random() < 0.2:
+            self.target = int(self.np_random.integers(self.n))
+        return self._obs(), reward, False, self.t >= self.steps, {}
+
+
+@pytest.mark.parametrize("env", [Follow, Match, Hold])
 def test_the_toy_tasks_are_gymnasium_envs(env):
     check_env(env(), skip_render_check=True)
 
@@ -123,3 +152,21 @@ def test_the_world_model_agent_improves_its_return(server_factory, tmp_path, env
         v = action_values(tmp_path / "ckpt")
         # (README, Learning: the values measured; an untrained actor gives each action 1/3.)
         assert v["range"] > v["noise"] and v["gain"] > 0.05 and v["π(best)"] > v["π(worst)"] + 0.3, v
+
+
+def test_a_held_discrete_action_is_plain_to_the_model_only_beside_the_last_action(server_factory, tmp_path):
+    """`full`'s discrete transition input is the change onehot(a_t) − onehot(a_{t−1}): a held
+    action reads as 0 whichever it is. With `model.transition_prev_action` the model also sees
+    a_{t−1}; on Hold, where holding is right and the last action is not in view, the model's
+    values of the actions then lie further apart (README, Atari: why this matters there)."""
+    values = {}
+    for prev in ("false", "true"):
+        server = server_factory(args=["--set", "train.train_ratio=32", "--set", "train.prefill_steps=200",
+                                      "--set", f"model.transition_prev_action={prev}",
+                                      "--checkpoint-dir", str(tmp_path / prev)])
+        with AgentClient(server.address, timeout=30) as c:
+            episode_returns(c, Hold(), 150, eval=False, seed=0, wait=True)
+            c.save_checkpoint()
+        server.stop()
+        values[prev] = action_values(tmp_path / prev)
+    assert values["true"]["range"] > 1.5 * values["false"]["range"], values
