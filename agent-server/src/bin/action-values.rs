@@ -50,7 +50,8 @@ fn main() {
 
 /// The checkpoints to read, oldest first, and the folder that holds them.
 fn checkpoints(path: &Path, all: bool) -> Result<(Vec<PathBuf>, PathBuf)> {
-    if checkpoint::latest(path)?.is_none() {
+    let latest = checkpoint::latest(path)?;
+    if latest.is_none() {
         if !path.join("meta.toml").is_file() {
             bail!("{} is neither a checkpoint folder (ckpt-N) nor a checkpoint dir", path.display());
         }
@@ -67,7 +68,7 @@ fn checkpoints(path: &Path, all: bool) -> Result<(Vec<PathBuf>, PathBuf)> {
             })
             .collect()
     } else {
-        checkpoint::latest(path)?.into_iter().collect()
+        latest.into_iter().collect()
     };
     found.sort();
     Ok((found, path.to_path_buf()))
@@ -82,7 +83,6 @@ fn run() -> Result<()> {
     if episodes.is_empty() {
         bail!("{} holds no stored episode", replay.display());
     }
-    let mut actions = None;
     println!("| gradient steps | start states | S | range | noise | gain | π(best) | π(worst) | 1/n |");
     println!("|---|---|---|---|---|---|---|---|---|");
     let mut per_action = vec![];
@@ -95,7 +95,6 @@ fn run() -> Result<()> {
         if cfg.agent != AgentKind::Dreamer {
             bail!("action values are of the world model; {} is of agent {}", path.display(), cfg.agent.name());
         }
-        actions.get_or_insert(n);
         let run = Run::<DreamerLearner>::restore(path, &cfg)?;
         let len = cfg.train.seq_len as usize;
         let picks: Vec<_> = episodes
@@ -134,10 +133,10 @@ fn run() -> Result<()> {
         );
         per_action.push((saved.meta.gradient_steps, s.per_action));
     }
-    let n = actions.unwrap_or(0);
+    let n = per_action.first().map_or(0, |(_, row)| row.len());
     println!("\nPer action: mean of Q̄_i − mean_j Q̄_j (in S) / mean π_i\n");
     println!("| gradient steps |{}", (0..n).map(|i| format!(" {i} |")).collect::<String>());
-    println!("|---|{}", "---|".repeat(n as usize));
+    println!("|---|{}", "---|".repeat(n));
     for (steps, row) in per_action {
         let cells: String = row.iter().map(|(q, p)| format!(" {q:+.3} / {p:.3} |")).collect();
         println!("| {steps} |{cells}");

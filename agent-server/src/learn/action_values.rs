@@ -34,7 +34,8 @@ pub fn action_values(
     cfg: &TrainConfig,
     seeds: i64,
 ) -> Result<ActionValues> {
-    let PolicyDist::Categorical { logits, .. } = m.actor.dist(&start.feat(), prev_action) else {
+    let feat0 = start.feat();
+    let PolicyDist::Categorical { logits, .. } = m.actor.dist(&feat0, prev_action) else {
         bail!("action values are of discrete actions; this actor's are continuous");
     };
     let (n_states, n) = (prev_action.size()[0], prev_action.size()[1]);
@@ -48,7 +49,7 @@ pub fn action_values(
             let u0 = m.actor.transition_input(&first, &first, prev_action);
             let next = m.rssm.img_step(start, &u0, true);
             let rest = imagine(m, &next, &first, &ones, cfg.horizon - 1);
-            let feat = Tensor::cat(&[start.feat().unsqueeze(0), rest.feat], 0);
+            let feat = Tensor::cat(&[feat0.unsqueeze(0), rest.feat], 0);
             let input = Tensor::cat(&[u0.unsqueeze(0), rest.input], 0);
             let prev = Tensor::cat(&[prev_action.unsqueeze(0), rest.prev_action], 0);
             q.push(imagined_returns(m, &feat, &input, &prev, cfg).returns.get(0));
