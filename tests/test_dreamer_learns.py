@@ -149,11 +149,12 @@ def test_the_world_model_agent_improves_its_return(server_factory, tmp_path, env
     if isinstance(env, Match):
         # What the model says the actions are worth (the action-values command): the target's
         # reward makes them differ by more than one rollout's noise, and the actor favours the best;
-        # a_{t-1} is in Match's observation, so the first action moves the imagined state.
+        # a_{t-1} is in Match's observation, so the first action moves the imagined state (by
+        # prior standard deviations; on Hold, whose observation no action changes, ~0.03).
         v = action_values(tmp_path / "ckpt")
         # (README, Learning: the values measured; an untrained actor gives each action 1/3.)
         assert v["range"] > v["noise"] and v["gain"] > 0.05 and v["π(best)"] > v["π(worst)"] + 0.3, v
-        assert v["state, step 1"] > 0.5, v
+        assert v["state, step 1"] > 0.3, v
 
 
 def test_a_held_discrete_action_is_plain_to_the_model_only_beside_the_last_action(server_factory, tmp_path):

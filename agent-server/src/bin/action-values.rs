@@ -2,9 +2,9 @@
 //! (`learn/action_values.rs`), from the posterior states of its run's newest stored
 //! episodes: one row per checkpoint, in units of the return scale S that divides the
 //! actor's advantages. A range well under the noise means the imagined returns barely
-//! depend on the action, so REINFORCE has little to climb. The state columns say whether
-//! the imagined states still move with the first action (after it, and at the horizon),
-//! in units of one rollout's noise.
+//! depend on the action, so REINFORCE has little to climb. The state columns say how far
+//! the first action moves the imagined state (after it, and at the horizon), in the
+//! prior's standard deviations: near 0, the transition ignores the action.
 //!
 //!   cargo run --release -p agent-server --bin action-values -- --checkpoint RUN/ckpt --all
 use std::path::{Path, PathBuf};
@@ -121,9 +121,8 @@ fn run() -> Result<()> {
             let v = action_values(m, &start, &prev, &cfg.train, args.seeds)?;
             Ok((keep.size()[0], summarize(&v, run.learner.norm.scale())))
         })?;
-        let gap = |k: usize| s.state_gap.map_or("–".into(), |g| format!("{:.3}", g[k]));
         println!(
-            "| {} | {} | {:.2} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {} | {} |",
+            "| {} | {} | {:.2} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} |",
             saved.meta.gradient_steps,
             states,
             run.learner.norm.scale(),
@@ -133,8 +132,8 @@ fn run() -> Result<()> {
             s.p_best,
             s.p_worst,
             1.0 / n as f64,
-            gap(0),
-            gap(1)
+            s.state_gap[0],
+            s.state_gap[1]
         );
         per_action.push((saved.meta.gradient_steps, s.per_action));
     }

@@ -8,9 +8,11 @@
 //! Each seed's rollouts of the n actions share their random draws (common random
 //! numbers), so the differences between actions are theirs more than the sampler's.
 //!
-//! Beside the values, how far the imagined states themselves move with the first action,
-//! right after it and at the horizon: a transition that reads the action but a reward
-//! head and critic that do not give states apart and values alike.
+//! Beside the values, how far the first action moves the imagined state itself, right
+//! after it and at the horizon: the spread over actions of the prior's mean in units of
+//! its standard deviation. Near 0 the next latents of all actions overlap, so the
+//! transition ignores the action; states apart with values alike point at the reward
+//! head and critic instead.
 use anyhow::{bail, Result};
 use tch::{Kind, Tensor};
 
@@ -26,12 +28,10 @@ pub struct ActionValues {
     pub q: Tensor,
     /// [N, n]: the actor's π(i | s).
     pub probs: Tensor,
-    /// [2]: the features' standard deviation over the first actions (one seed's
-    /// rollouts), after the first step and at the horizon; means over seeds, states and
-    /// feature dimensions.
-    pub action_spread: Tensor,
-    /// [2]: the same over seeds (one action's rollouts), 0 with one seed.
-    pub seed_spread: Tensor,
+    /// [2]: after the first step and at the horizon, the prior mean's standard deviation
+    /// over the first actions (one seed's rollouts) over the prior's standard deviation,
+    /// per latent dimension; the mean over seeds, states and dimensions.
+    pub state_gap: Tensor,
 }
 
 /// Q(s, i) for the `start` states [N] with their `prev_action` [N, n] (one-hot), over
@@ -51,12 +51,9 @@ pub fn action_values(
     let (n_states, n) = (prev_action.size()[0], prev_action.size()[1]);
     let ones = Tensor::ones([n_states], (Kind::Float, prev_action.device()));
     let mut q = Vec::with_capacity((seeds * n) as usize);
-    // Sums over seeds of the states and their squares, [n, 2, N, F]: the seed spread
-    // without holding every seed's states at once.
-    let (mut sum, mut sum_sq) = (None::<Tensor>, None::<Tensor>);
-    let mut action_spread = Tensor::zeros([2], (Kind::Float, prev_action.device()));
+    let mut state_gap = Tensor::zeros([2], (Kind::Float, prev_action.device()));
     for seed in 0..seeds {
-        let mut after = Vec::with_capacity(n as usize);
+        let (mut means, mut stds) = (Vec::with_capacity(n as usize), Vec::with_capacity(n as usize));
         for i in 0..n {
             tch::manual_seed(seed);
             let first =
@@ -65,30 +62,22 @@ pub fn action_values(
             let next = m.rssm.img_step(start, &u0, true);
             let rest = imagine(m, &next, &first, &ones, cfg.horizon - 1);
             let feat = Tensor::cat(&[feat0.unsqueeze(0), rest.feat], 0);
-            after.push(Tensor::stack(&[feat.get(1), feat.get(cfg.horizon)], 0));
+            let (mean, std) = m.rssm.prior_stats(&feat.get(cfg.horizon).narrow(-1, 0, m.rssm.deter));
+            means.push(Tensor::stack(&[&next.mean, &mean], 0));
+            stds.push(Tensor::stack(&[&next.std, &std], 0));
             let input = Tensor::cat(&[u0.unsqueeze(0), rest.input], 0);
             let prev = Tensor::cat(&[prev_action.unsqueeze(0), rest.prev_action], 0);
             q.push(imagined_returns(m, &feat, &input, &prev, cfg).returns.get(0));
         }
-        let after = Tensor::stack(&after, 0);
-        action_spread += after.std_dim(0, true, false).mean_dim(&[1i64, 2][..], false, Kind::Float) / seeds as f64;
-        let sq = &after * &after;
-        sum = Some(sum.map_or(after.shallow_clone(), |s| s + &after));
-        sum_sq = Some(sum_sq.map_or(sq.shallow_clone(), |s| s + &sq));
+        // [n, 2, N, S] each: the spread over actions against the prior's own.
+        let (means, stds) = (Tensor::stack(&means, 0), Tensor::stack(&stds, 0));
+        let gap = means.std_dim(0, true, false) / stds.mean_dim(0, false, Kind::Float);
+        state_gap += gap.mean_dim(&[1i64, 2][..], false, Kind::Float) / seeds as f64;
     }
-    let seed_spread = match (sum, sum_sq) {
-        (Some(sum), Some(sum_sq)) if seeds > 1 => {
-            let mean = sum / seeds as f64;
-            let var = (sum_sq / seeds as f64 - &mean * &mean).clamp_min(0.0) * (seeds as f64 / (seeds - 1) as f64);
-            var.sqrt().mean_dim(&[0i64, 2, 3][..], false, Kind::Float)
-        }
-        _ => Tensor::zeros([2], (Kind::Float, prev_action.device())),
-    };
     Ok(ActionValues {
         q: Tensor::stack(&q, 0).view([seeds, n, n_states]),
         probs: logits.softmax(-1, Kind::Float),
-        action_spread,
-        seed_spread,
+        state_gap,
     })
 }
 
@@ -108,8 +97,8 @@ pub struct Summary {
     /// Per action: mean of Q̄_i − mean_j Q̄_j, and of π_i.
     pub per_action: Vec<(f64, f64)>,
     /// How far the first action moves the imagined state, after it and at the horizon,
-    /// in units of one rollout's noise (the spread over seeds); `None` with one seed.
-    pub state_gap: Option<[f64; 2]>,
+    /// in the prior's standard deviations (`ActionValues::state_gap`).
+    pub state_gap: [f64; 2],
 }
 
 pub fn summarize(v: &ActionValues, scale: f64) -> Summary {
@@ -128,10 +117,7 @@ pub fn summarize(v: &ActionValues, scale: f64) -> Summary {
         p_best: at(mean.argmax(-1, false)),
         p_worst: at(mean.argmin(-1, false)),
         per_action,
-        state_gap: (seeds > 1).then(|| {
-            let gap = |k: i64| v.action_spread.double_value(&[k]) / v.seed_spread.double_value(&[k]);
-            [gap(0), gap(1)]
-        }),
+        state_gap: [v.state_gap.double_value(&[0]), v.state_gap.double_value(&[1])],
     }
 }
 
@@ -177,8 +163,8 @@ mod tests {
 
     /// A model whose transition, reward head and slow critic do not read the action gives
     /// every first action the same Q and the same imagined states in each seed (the draws
-    /// are shared), while Q and the states still vary between seeds (the noise is
-    /// measured, not zero). The same model before it is blinded has states apart.
+    /// are shared), while Q still varies between seeds (the noise is measured, not zero).
+    /// The same model before it is blinded puts the actions' next states apart.
     #[test]
     fn an_action_blind_model_values_every_action_alike() {
         let _rng = crate::torch_rng_lock();
@@ -187,7 +173,7 @@ mod tests {
         let (vs, m) = crate::model::build(&cfg.model, &spec(), Device::Cpu);
         let (start, prev) = starts(&m, 6);
         let seeing = tch::no_grad(|| action_values(&m, &start, &prev, &cfg.train, 3)).unwrap();
-        let [first, last] = summarize(&seeing, 1.0).state_gap.unwrap();
+        let [first, last] = summarize(&seeing, 1.0).state_gap;
         assert!(first > 0.05 && last > 0.05, "a fresh model reads the action: state gaps {first}, {last}");
         blind(&vs, "rssm.img_in", N);
         blind(&vs, "reward.l0", N);
@@ -198,9 +184,7 @@ mod tests {
         assert!(s.range < 1e-5, "action-blind range {}", s.range);
         assert!(s.noise > 1e-4, "seeds differ: noise {}", s.noise);
         assert!(s.gain.abs() < 1e-5, "gain {}", s.gain);
-        assert!(v.action_spread.abs().max().double_value(&[]) < 1e-6, "states apart: {}", v.action_spread);
-        assert!(v.seed_spread.min().double_value(&[]) > 1e-3, "seeds' states alike: {}", v.seed_spread);
-        assert_eq!(s.state_gap.map(|g| g.map(|x| x < 1e-4)), Some([true, true]), "{:?}", s.state_gap);
+        assert_eq!(s.state_gap.map(|x| x < 1e-5), [true, true], "{:?}", s.state_gap);
     }
 
     /// Trained on data where the reward is 1 exactly when the action is 2 (and with the
@@ -264,17 +248,14 @@ mod tests {
         // Q̄ per state: [1, 3] and [2, 2]; π: [0.25, 0.75] and [0.5, 0.5].
         let q = Tensor::from_slice(&[1f32, 2.0, 3.0, 2.0]).view([1, 2, 2]);
         let probs = Tensor::from_slice(&[0.25f32, 0.75, 0.5, 0.5]).view([2, 2]);
-        let spread = Tensor::from_slice(&[1f32, 2.0]);
-        let v = ActionValues { q, probs, action_spread: spread.shallow_clone(), seed_spread: spread * 4 };
+        let v = ActionValues { q, probs, state_gap: Tensor::from_slice(&[0.5f32, 0.25]) };
         let s = summarize(&v, 2.0);
         // range: (2 + 0)/2 states/S; gain: state 1 0.25·(−1) + 0.75·1 = 0.5, state 2 0.
         assert!((s.range - 0.5).abs() < 1e-6 && (s.gain - 0.125).abs() < 1e-6, "{s:?}");
         // state 2's tie: argmax and argmin both give its first action.
         assert!((s.p_best - 0.625).abs() < 1e-6 && (s.p_worst - 0.375).abs() < 1e-6, "{s:?}");
         assert_eq!(s.noise, 0.0);
-        assert_eq!(s.state_gap, None, "one seed: no noise to compare with");
-        let two_seeds = ActionValues { q: Tensor::cat(&[&v.q, &v.q], 0), ..v };
-        assert_eq!(summarize(&two_seeds, 2.0).state_gap, Some([0.25, 0.25]), "spreads 1, 2 against 4, 8");
+        assert_eq!(s.state_gap, [0.5, 0.25]);
         assert!((s.per_action[0].0 + 0.25).abs() < 1e-6 && (s.per_action[1].1 - 0.625).abs() < 1e-6, "{s:?}");
     }
 }

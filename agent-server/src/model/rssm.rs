@@ -132,6 +132,12 @@ impl Rssm {
         (stoch, mean, std)
     }
 
+    /// The prior's mean and standard deviation at deterministic state `deter`.
+    pub fn prior_stats(&self, deter: &Tensor) -> (Tensor, Tensor) {
+        let (_, mean, std) = self.dist(self.prior.forward(deter), false);
+        (mean, std)
+    }
+
     /// Prior `p(s_t | s_{t-1}, u_{t-1})` where `u` is the transition's action input.
     pub fn img_step(&self, prev: &State, input_action: &Tensor, sample: bool) -> State {
         let x = Tensor::cat(&[&prev.stoch, input_action], -1).apply(&self.img_in).apply(&self.img_in_ln).silu();
