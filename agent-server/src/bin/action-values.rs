@@ -6,6 +6,11 @@
 //! the first action moves the imagined state (after it, and at the horizon), in the
 //! prior's standard deviations: near 0, the transition ignores the action.
 //!
+//! A second table says how hard each term of the actor's loss pulls on the actor
+//! (`learn/actor_gradients.rs`): the return term's gradient, how much of it up to four batches
+//! the size of a training step's agree on, and each regularizer's gradient with the share
+//! of that signal it cancels.
+//!
 //!   cargo run --release -p agent-server --bin action-values -- --checkpoint RUN/ckpt --all
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -16,6 +21,7 @@ use clap::Parser;
 use agent_server::checkpoint::{self, Saved};
 use agent_server::config::AgentKind;
 use agent_server::learn::action_values::{action_values, summarize, Summary};
+use agent_server::learn::actor_gradients::{actor_gradients, ActorGradients};
 use agent_server::learn::learner::DreamerLearner;
 use agent_server::learn::losses::observe;
 use agent_server::learn::replay::assemble;
@@ -88,6 +94,7 @@ fn run() -> Result<()> {
     println!("| gradient steps | start states | S | range | noise | gain | π(best) | π(worst) | 1/n | state, step 1 | state, step H |");
     println!("|---|---|---|---|---|---|---|---|---|---|---|");
     let mut per_action = vec![];
+    let mut gradients: Vec<(u64, Option<ActorGradients>)> = vec![];
     for path in &paths {
         let saved = Saved::open(path)?;
         let cfg = saved.config.clone();
@@ -107,9 +114,9 @@ fn run() -> Result<()> {
         if picks.is_empty() {
             bail!("the newest episodes are shorter than a window ({len} steps)");
         }
-        let (states, s): (i64, Summary) = tch::no_grad(|| -> Result<_> {
+        let m = &run.learner.model;
+        let (start, prev) = tch::no_grad(|| -> Result<_> {
             tch::manual_seed(0);
-            let m = &run.learner.model;
             let batch = assemble(&picks, len, &saved.meta.spec, tch::Device::Cpu);
             let roll = observe(m, &batch);
             let keep = (batch.valid.flatten(0, 1) * batch.cont.flatten(0, 1)).gt(0.5).nonzero().squeeze_dim(-1);
@@ -118,9 +125,20 @@ fn run() -> Result<()> {
             }
             let start = roll.post.flatten_batch().rows(&keep);
             let prev = batch.prev_action.flatten(0, 1).index_select(0, &keep);
-            let v = action_values(m, &start, &prev, &cfg.train, args.seeds)?;
-            Ok((keep.size()[0], summarize(&v, run.learner.norm.scale())))
+            Ok((start, prev))
         })?;
+        let states = prev.size()[0];
+        let s: Summary = tch::no_grad(|| -> Result<_> {
+            let v = action_values(m, &start, &prev, &cfg.train, args.seeds)?;
+            Ok(summarize(&v, run.learner.norm.scale()))
+        })?;
+        // Up to 4 sets the size of a training step's batch of start states; 2 halves where
+        // there are fewer.
+        let per_set = (cfg.train.batch_size * cfg.train.seq_len).min(states / 2);
+        let sets = (states / per_set.max(1)).min(4);
+        tch::manual_seed(1);
+        let g = if states >= 2 { Some(actor_gradients(&run.learner, &start, &prev, sets, per_set)?) } else { None };
+        gradients.push((saved.meta.gradient_steps, g));
         println!(
             "| {} | {} | {:.2} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} |",
             saved.meta.gradient_steps,
@@ -144,6 +162,28 @@ fn run() -> Result<()> {
     for (steps, row) in per_action {
         let cells: String = row.iter().map(|(q, p)| format!(" {q:+.3} / {p:.3} |")).collect();
         println!("| {steps} |{cells}");
+    }
+    println!("\nActor gradient by term (norms over the actor's parameters, one training step's; agreement: the share of the return term's that is signal; against: the share of that signal each regularizer cancels)\n");
+    println!("| gradient steps | sets × states | returns | agreement | signal | entropy | KL | energy | entropy against | KL against | energy against | KL, energy trained |");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
+    for (steps, g) in gradients {
+        let Some(g) = g else {
+            println!("| {steps} | one start state: no two sets | – | – | – | – | – | – | – | – | – | – |");
+            continue;
+        };
+        let [e, k, en] = g.against;
+        println!(
+            "| {steps} | {} × {} | {:.2e} | {:.3} | {:.2e} | {:.2e} | {:.2e} | {:.2e} | {e:.3} | {k:.3} | {en:.3} | {} |",
+            g.sets,
+            g.states,
+            g.returns,
+            g.agreement,
+            g.signal,
+            g.entropy,
+            g.kl,
+            g.energy,
+            if g.regularized { "yes" } else { "no" }
+        );
     }
     Ok(())
 }

@@ -122,7 +122,7 @@ pub fn summarize(v: &ActionValues, scale: f64) -> Summary {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::config::{Config, Variant};
     use crate::learn::learner::DreamerLearner;
@@ -132,13 +132,13 @@ mod tests {
     use crate::spec::{ActionSpace, EnvSpec, ObsSpec};
     use tch::Device;
 
-    const N: i64 = 3;
+    pub(crate) const N: i64 = 3;
 
-    fn spec() -> EnvSpec {
+    pub(crate) fn spec() -> EnvSpec {
         EnvSpec { obs: ObsSpec::Vector { dim: 3 }, action: ActionSpace::Discrete { n: N } }
     }
 
-    fn absolute() -> Config {
+    pub(crate) fn absolute() -> Config {
         let mut cfg = Config::preset("tiny").unwrap();
         cfg.model.variant = Variant::Absolute;
         cfg
@@ -150,7 +150,7 @@ mod tests {
     }
 
     /// Zeroes the weights of `layer`'s last `n` input columns: it no longer reads them.
-    fn blind(vs: &tch::nn::VarStore, layer: &str, n: i64) {
+    pub(crate) fn blind(vs: &tch::nn::VarStore, layer: &str, n: i64) {
         tch::no_grad(|| {
             for (name, w) in vs.variables() {
                 if name == format!("{layer}.weight") {
@@ -187,12 +187,10 @@ mod tests {
         assert_eq!(s.state_gap.map(|x| x < 1e-5), [true, true], "{:?}", s.state_gap);
     }
 
-    /// Trained on data where the reward is 1 exactly when the action is 2 (and with the
-    /// slow critic at 0), the model values action 2 about 1 above the others, and the
-    /// summary says so by action.
-    #[test]
-    fn a_learnt_reward_for_one_action_makes_it_the_best() {
-        let _rng = crate::torch_rng_lock();
+    /// A learner trained on data where the reward is 1 exactly when the action is 2, its
+    /// slow critic at 0; with the posterior states of that data (16 windows of 8 steps) and
+    /// their previous actions.
+    pub(crate) fn reward_for_action_two() -> (DreamerLearner, State, Tensor) {
         tch::set_num_threads(1);
         tch::manual_seed(0);
         let cfg = absolute();
@@ -231,6 +229,16 @@ mod tests {
             let roll = losses::observe(&learner.model, &batch);
             (roll.post.flatten_batch(), batch.prev_action.flatten(0, 1))
         });
+        (learner, start, prev)
+    }
+
+    /// Trained to pay for action 2, the model values action 2 about 1 above the others,
+    /// and the summary says so by action.
+    #[test]
+    fn a_learnt_reward_for_one_action_makes_it_the_best() {
+        let _rng = crate::torch_rng_lock();
+        let (learner, start, prev) = reward_for_action_two();
+        let cfg = absolute();
         let v = tch::no_grad(|| action_values(&learner.model, &start, &prev, &cfg.train, 2)).unwrap();
         let s = summarize(&v, 1.0);
         let best = s.per_action[2].0;

@@ -246,9 +246,24 @@ impl Component for ReturnNorm {
 }
 
 pub struct BehaviorLosses {
+    /// The sum of `parts`' terms that this variant trains with.
     pub actor: Tensor,
+    pub parts: ActorParts,
     pub critic: Tensor,
     pub terms: BTreeMap<String, f64>,
+}
+
+/// The actor's loss term by term, each weighted as it enters `actor`
+/// (`learn/actor_gradients.rs` measures what each pulls).
+pub struct ActorParts {
+    /// −R/S (continuous) or −log π·sg(A)/S (discrete).
+    pub returns: Tensor,
+    /// −η·H[π].
+    pub entropy: Tensor,
+    /// β_KL·KL and the energy penalty; in `actor` only where `regularized`.
+    pub kl: Tensor,
+    pub energy: Tensor,
+    pub regularized: bool,
 }
 
 /// What the model predicts along an imagined rollout, each [H, N] (`target_v` [H+1, N]).
@@ -314,12 +329,18 @@ pub fn behavior_losses(
             (wmean(&(taken * advantage)), entropy, kl)
         }
     };
-    let energy = energy_penalty(&imag.residual, cfg.energy_weight);
-    let mut actor = -objective - wmean(&entropy) * cfg.actor_entropy;
-    // The regularizers act on residuals: `absolute` and `no-reg` have none.
+    let parts = ActorParts {
+        returns: -objective,
+        entropy: wmean(&entropy) * -cfg.actor_entropy,
+        kl: wmean(&reg_kl) * cfg.residual_kl_weight,
+        energy: wmean(&energy_penalty(&imag.residual, cfg.energy_weight)),
+        // The regularizers act on residuals: `absolute` and `no-reg` have none.
+        regularized: cfg.residual_reg.unwrap_or(variant.regularized()),
+    };
+    let mut actor = &parts.returns + &parts.entropy;
     let mut regularizer = 0.0;
-    if cfg.residual_reg.unwrap_or(variant.regularized()) {
-        let reg = wmean(&reg_kl) * cfg.residual_kl_weight + wmean(&energy);
+    if parts.regularized {
+        let reg = &parts.kl + &parts.energy;
         regularizer = reg.double_value(&[]);
         actor += reg;
     }
@@ -341,7 +362,7 @@ pub fn behavior_losses(
     terms.insert("critic/loss".into(), critic.double_value(&[]));
     terms.insert("imag/return".into(), returns.mean(Kind::Float).double_value(&[]));
     terms.insert("imag/reward".into(), reward.mean(Kind::Float).double_value(&[]));
-    BehaviorLosses { actor, critic, terms }
+    BehaviorLosses { actor, parts, critic, terms }
 }
 
 #[cfg(test)]

@@ -1,6 +1,7 @@
 //! Learning: the replay store, the losses, the optimiser, the train-ratio limiter and
 //! the trainer thread.
 pub mod action_values;
+pub mod actor_gradients;
 pub mod augment;
 pub mod imagine;
 pub mod learner;
