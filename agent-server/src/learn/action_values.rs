@@ -150,7 +150,7 @@ pub(crate) mod tests {
     }
 
     /// Zeroes the weights of `layer`'s last `n` input columns: it no longer reads them.
-    pub(crate) fn blind(vs: &tch::nn::VarStore, layer: &str, n: i64) {
+    fn blind(vs: &tch::nn::VarStore, layer: &str, n: i64) {
         tch::no_grad(|| {
             for (name, w) in vs.variables() {
                 if name == format!("{layer}.weight") {
@@ -159,6 +159,14 @@ pub(crate) mod tests {
                 }
             }
         });
+    }
+
+    /// The transition, the reward head and the slow critic no longer read the action: the
+    /// last `N` input columns of their first layers, where the action comes in.
+    pub(crate) fn blind_to_actions(vs: &tch::nn::VarStore) {
+        blind(vs, "rssm.img_in", N);
+        blind(vs, "reward.l0", N);
+        blind(vs, "critic_target.l0", N);
     }
 
     /// A model whose transition, reward head and slow critic do not read the action gives
@@ -175,9 +183,7 @@ pub(crate) mod tests {
         let seeing = tch::no_grad(|| action_values(&m, &start, &prev, &cfg.train, 3)).unwrap();
         let [first, last] = summarize(&seeing, 1.0).state_gap;
         assert!(first > 0.05 && last > 0.05, "a fresh model reads the action: state gaps {first}, {last}");
-        blind(&vs, "rssm.img_in", N);
-        blind(&vs, "reward.l0", N);
-        blind(&vs, "critic_target.l0", N);
+        blind_to_actions(&vs);
         let v = tch::no_grad(|| action_values(&m, &start, &prev, &cfg.train, 3)).unwrap();
         assert_eq!(v.q.size(), [3, N, 6]);
         let s = summarize(&v, 1.0);

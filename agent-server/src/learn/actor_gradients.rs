@@ -13,10 +13,10 @@ use anyhow::{bail, Result};
 use tch::{Kind, Tensor};
 
 use super::imagine::imagine;
-use super::learner::DreamerLearner;
+use super::learner::{tensors, DreamerLearner};
 use super::losses::behavior_losses;
 use crate::model::rssm::State;
-use crate::model::{self, Group};
+use crate::model::Group;
 
 /// Gradient norms over the actor's parameters of each term as it enters the actor's loss
 /// (its weight included), as one training step's batch of start states gives them (the
@@ -57,7 +57,7 @@ pub fn actor_gradients(
     per_set: i64,
 ) -> Result<ActorGradients> {
     let (m, cfg, variant) = (&learner.model, &learner.cfg.train, learner.cfg.model.variant);
-    let actor: Vec<Tensor> = model::params(&learner.vs, Group::Actor).into_iter().map(|(_, t)| t).collect();
+    let actor = tensors(&learner.vs, Group::Actor);
     let n = prev_action.size()[0];
     if sets < 2 || per_set < 1 || n < sets * per_set {
         let need = sets * per_set;
@@ -117,7 +117,7 @@ pub fn actor_gradients(
 mod tests {
     use super::*;
     use crate::config::{Config, Variant};
-    use crate::learn::action_values::tests::{absolute, blind, reward_for_action_two, spec, N};
+    use crate::learn::action_values::tests::{absolute, blind_to_actions, reward_for_action_two, spec, N};
     use tch::Device;
 
     /// Fresh states with a random last action each, so the KL to "keep it" is not 0.
@@ -141,9 +141,7 @@ mod tests {
         cfg.model.mlp_units = 128;
         tch::manual_seed(0);
         let blinded = learner(&cfg);
-        blind(&blinded.vs, "rssm.img_in", N);
-        blind(&blinded.vs, "reward.l0", N);
-        blind(&blinded.vs, "critic_target.l0", N);
+        blind_to_actions(&blinded.vs);
         let (start, prev) = fresh_starts(&blinded, 512);
         let g = actor_gradients(&blinded, &start, &prev, 16, 32).unwrap();
         assert!(g.returns > 0.0 && g.agreement.abs() < 0.3, "an action-blind model's return gradient is noise: {g:?}");

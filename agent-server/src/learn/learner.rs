@@ -26,7 +26,8 @@ pub struct DreamerLearner {
     pub norm: ReturnNorm,
 }
 
-fn tensors(vs: &nn::VarStore, group: Group) -> Vec<Tensor> {
+/// A group's parameters, in `model::params`' order.
+pub(crate) fn tensors(vs: &nn::VarStore, group: Group) -> Vec<Tensor> {
     model::params(vs, group).into_iter().map(|(_, t)| t).collect()
 }
 
