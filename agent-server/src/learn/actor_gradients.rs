@@ -65,16 +65,7 @@ pub fn actor_gradients(
     }
     let device = prev_action.device();
     let order = Tensor::randperm(n, (Kind::Int64, device));
-    let size: i64 = actor.iter().map(|p| p.numel() as i64).sum();
-    // A term with no path to the actor (the energy of `absolute`'s discrete actions, which
-    // reports a_t − a_{t−1}) pulls with 0; libtorch must not be asked for its gradient.
-    let grad = |t: &Tensor| -> Tensor {
-        if !t.requires_grad() {
-            return Tensor::zeros([size], (Kind::Float, device));
-        }
-        let g = Tensor::run_backward(&[t], &actor, true, false);
-        Tensor::cat(&g.iter().map(|g| g.flatten(0, -1)).collect::<Vec<_>>(), 0)
-    };
+    let grad = |t: &Tensor| flat_gradient(t, &actor);
     let mut grads: Vec<[Tensor; 4]> = Vec::with_capacity(sets as usize);
     let mut regularized = false;
     for k in 0..sets {
@@ -111,6 +102,20 @@ pub fn actor_gradients(
         against: [against(1), against(2), against(3)],
         regularized,
     })
+}
+
+/// d`term`/d`params`, concatenated. A term with no path to the actor (the energy of
+/// `absolute`'s discrete actions, which reports a_t − a_{t−1}) pulls with 0, and so does it
+/// on a parameter it does not reach: libtorch returns no gradient for either.
+fn flat_gradient(term: &Tensor, params: &[Tensor]) -> Tensor {
+    let zeros = |p: &Tensor| Tensor::zeros([p.numel() as i64], (Kind::Float, p.device()));
+    if !term.requires_grad() {
+        return Tensor::cat(&params.iter().map(zeros).collect::<Vec<_>>(), 0);
+    }
+    let g = Tensor::run_backward(&[term], params, true, false);
+    let flat =
+        g.iter().zip(params).map(|(g, p)| if g.defined() { g.flatten(0, -1).to_kind(Kind::Float) } else { zeros(p) });
+    Tensor::cat(&flat.collect::<Vec<_>>(), 0)
 }
 
 #[cfg(test)]
@@ -188,6 +193,19 @@ mod tests {
         assert_eq!(ten.entropy, 0.0);
         assert!((ten.returns - one.returns).abs() < 1e-6 * one.returns, "{} against {}", ten.returns, one.returns);
         assert!(!at(0.01, 3e-4, Variant::Absolute).regularized);
+    }
+
+    /// A parameter the term does not reach gets zeros, in its place in the concatenation.
+    #[test]
+    fn an_unreached_parameter_pulls_with_zero() {
+        let (a, b) = (
+            Tensor::ones([2], (Kind::Float, Device::Cpu)).set_requires_grad(true),
+            Tensor::ones([3], (Kind::Float, Device::Cpu)).set_requires_grad(true),
+        );
+        let g = flat_gradient(&(&a * 2.0).sum(Kind::Float), &[b.shallow_clone(), a.shallow_clone()]);
+        assert_eq!(Vec::<f32>::try_from(&g).unwrap(), vec![0.0, 0.0, 0.0, 2.0, 2.0]);
+        let constant = Tensor::ones([], (Kind::Float, Device::Cpu));
+        assert_eq!(flat_gradient(&constant, &[a, b]).size(), [5]);
     }
 
     /// Too few start states for two sets is an error, not a panic.
