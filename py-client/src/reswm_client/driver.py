@@ -66,6 +66,30 @@ class RandomAgent:
         return None
 
 
+class ConstantAgent:
+    """The same action at every step: with random actions, a scripted floor (reswm_client.floors)."""
+
+    def __init__(self, action):
+        self.action = action
+
+    def act(self, obs):
+        return self.action
+
+    def observe(self, obs, reward, terminated, truncated):
+        return None
+
+
+def play(env, agent: Agent, seeds: list[int]) -> list[Episode]:
+    """One episode from each env seed, in order: the same starts for every agent given them."""
+    driver = Driver(env, agent)
+    episodes: list[Episode] = []
+    driver.on_episode(episodes.append)
+    for seed in seeds:
+        driver.reset(seed=seed)
+        driver(episodes=1)
+    return episodes
+
+
 class Callbacks:
     """``on_step`` / ``on_episode`` registration, shared by the drivers."""
 

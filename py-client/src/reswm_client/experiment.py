@@ -41,7 +41,7 @@ from tqdm import tqdm
 
 from reswm_client import predict as openl
 from reswm_client.client import AgentClient
-from reswm_client.driver import Driver, Episode, RandomAgent
+from reswm_client.driver import Driver, Episode, RandomAgent, play
 from reswm_client.metrics import control_metrics
 from reswm_client.runner import env_kwargs
 from reswm_client.server import LocalServer, wait_until_free
@@ -79,13 +79,12 @@ class RunSpec:
 
 def random_returns(env, episodes: int, seed: int) -> list[float]:
     """Returns of the uniform random policy: the floor a learning curve must rise above."""
-    driver = Driver(env, RandomAgent(env.action_space, seed))
-    returns = []
-    driver.on_episode(lambda ep: returns.append(ep.ret))
-    for i in range(episodes):
-        driver.reset(seed=seed + 1000 + i)
-        driver(episodes=1)
-    return returns
+    return [ep.ret for ep in play(env, RandomAgent(env.action_space, seed), floor_seeds(episodes, seed))]
+
+
+def floor_seeds(episodes: int, seed: int) -> list[int]:
+    """The env seeds of a run's random baseline (and of reswm_client.floors)."""
+    return [seed + 1000 + i for i in range(episodes)]
 
 
 def evaluate(client: AgentClient, env, episodes: int, seed: int, sampled: bool = False) -> list[dict]:
