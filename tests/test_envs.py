@@ -49,6 +49,8 @@ def test_dmc_frames_depend_on_the_state():
 def test_atari_is_discrete():
     env = reswm_envs.make("atari/ms_pacman")
     assert isinstance(env.action_space, spaces.Discrete) and env.action_space.n == 9
+    names = env.unwrapped.get_action_meanings()
+    assert len(names) == 9 and names[:2] == ["NOOP", "UP"] and len(set(names)) == 9
 
 
 def test_unknown_ids_are_refused_clearly():

@@ -71,3 +71,13 @@ def test_the_command_writes_its_rows(tmp_path, monkeypatch, capsys):
     rows = json.loads(out.read_text())
     assert [r["mean"] for r in rows[1:]] == [0.0, 10.0, 4.5]
     assert "always 2" in capsys.readouterr().out
+
+
+def test_an_atari_games_actions_are_named_as_ale_names_them():
+    import reswm_envs
+
+    env = reswm_envs.make("atari/assault")
+    try:
+        assert action_names(env) == ["NOOP", "FIRE", "UP", "RIGHT", "LEFT", "RIGHTFIRE", "LEFTFIRE"]
+    finally:
+        env.close()

@@ -64,6 +64,10 @@ class AtariEnv(gym.Env):
         obs, reward, terminated, truncated, info = self._env.step(int(action))
         return obs, float(reward), terminated, truncated, info
 
+    def get_action_meanings(self) -> list[str]:
+        """ALE's names for the actions, in action order (``NOOP``, ``FIRE``, ...)."""
+        return self._env.unwrapped.get_action_meanings()
+
     def render(self):
         return self._env.render()
 
