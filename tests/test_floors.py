@@ -81,3 +81,9 @@ def test_an_atari_games_actions_are_named_as_ale_names_them():
         assert action_names(env) == ["NOOP", "FIRE", "UP", "RIGHT", "LEFT", "RIGHTFIRE", "LEFTFIRE"]
     finally:
         env.close()
+
+
+def test_the_command_refuses_an_unknown_env_in_one_line(capsys):
+    assert floors_cli.main(["mujoco/ant"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and err.count("\n") == 1 and "mujoco" in err

@@ -15,7 +15,7 @@ import statistics
 import sys
 import time
 
-from gymnasium import spaces
+from gymnasium import error, spaces
 
 from reswm_client.driver import ConstantAgent, RandomAgent, play
 from reswm_client.experiment import floor_seeds
@@ -62,14 +62,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0, help="a run's --seeds value: the same env seeds as its baseline")
     p.add_argument("--out", type=pathlib.Path, help="also write the rows as JSON")
     args = p.parse_args(argv)
-    env = make_env(args.env)
-    try:
-        rows = floors(env, args.episodes, args.seed)
-    except ValueError as err:
+    try:  # an unknown id or a continuous env: one line, not a traceback
+        env = make_env(args.env)
+        try:
+            rows = floors(env, args.episodes, args.seed)
+        finally:
+            env.close()
+    except (ValueError, error.Error) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    finally:
-        env.close()
     print(table(rows))
     if args.out:
         args.out.write_text(json.dumps(rows, indent=1) + "\n")
